@@ -1,0 +1,139 @@
+"""``python -m sim_link``: the built-in plant behind PX4-SITL-like MAVLink endpoints."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from sim_link.mavlink_endpoint import Home
+from sim_link.physics.params import PRESETS
+from sim_link.world import MAX_VEHICLES, LoadKind, WorldConfig, main
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
+    try:
+        return (float(parts[0]), float(parts[1]), float(parts[2]))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m sim_link",
+        description=(
+            "Simulate N quadrotors (optionally carrying loads) with a PX4-like flight controller. "
+            "Each vehicle speaks MAVLink 2 on PX4 SITL's ports: instance i (system id i+1) sends "
+            "its offboard/API link to UDP 14540+i (listen there with udpin://0.0.0.0:14540+i) "
+            "and its ground-control link to 14550."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--vehicles", type=int, default=1, help=f"number of vehicles (1-{MAX_VEHICLES})"
+    )
+    parser.add_argument(
+        "--speed", type=float, default=1.0, help="simulated seconds per wall second"
+    )
+    parser.add_argument(
+        "--preset", choices=sorted(PRESETS), default="hummingbird", help="vehicle parameters"
+    )
+    parser.add_argument(
+        "--load",
+        choices=[k.value for k in LoadKind],
+        default="slung",
+        help="load carried by every vehicle",
+    )
+    parser.add_argument("--load-mass-kg", type=float, default=0.1)
+    parser.add_argument("--cable-length-m", type=float, default=0.6, help="slung load cable")
+    parser.add_argument(
+        "--fixed-load-position-frd-m",
+        type=_triple,
+        default=(0.0, 0.0, 0.05),
+        metavar="X,Y,Z",
+        help="fixed load centre of mass in the body frame",
+    )
+    parser.add_argument(
+        "--cog-offset-m",
+        type=_triple,
+        default=(0.0, 0.0, 0.0),
+        metavar="X,Y,Z",
+        help="vehicle CoG offset from the body origin, FRD",
+    )
+    parser.add_argument(
+        "--home",
+        type=_triple,
+        default=(47.397742, 8.545594, 488.0),
+        metavar="LAT,LON,ALT",
+        help="home position (deg, deg, m AMSL)",
+    )
+    parser.add_argument(
+        "--spacing-m", type=float, default=2.0, help="vehicle i starts this far east of vehicle i-1"
+    )
+    parser.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="stop after this much simulated time (default: run until Ctrl-C)",
+    )
+    parser.add_argument(
+        "--remote-host",
+        default="127.0.0.1",
+        help="where the MAVLink links send (the vehicle process / GCS host)",
+    )
+    parser.add_argument(
+        "--offboard-port-base",
+        type=int,
+        default=14540,
+        help="offboard link remote port of instance 0",
+    )
+    parser.add_argument(
+        "--local-port-base", type=int, default=14580, help="offboard link local port of instance 0"
+    )
+    parser.add_argument("--gcs-local-port-base", type=int, default=18570)
+    parser.add_argument("--gcs-port", type=int, default=14550, help="ground-control remote port")
+    return parser
+
+
+def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
+    args = build_parser().parse_args(argv)
+    lat, lon, alt = args.home
+    return WorldConfig(
+        vehicles=args.vehicles,
+        speed=args.speed,
+        preset=args.preset,
+        load=LoadKind(args.load),
+        load_mass_kg=args.load_mass_kg,
+        cable_length_m=args.cable_length_m,
+        fixed_load_position_frd_m=args.fixed_load_position_frd_m,
+        cog_offset_m=args.cog_offset_m,
+        home=Home(lat, lon, alt),
+        spacing_m=args.spacing_m,
+        duration_s=args.duration_s,
+        remote_host=args.remote_host,
+        offboard_remote_port_base=args.offboard_port_base,
+        offboard_local_port_base=args.local_port_base,
+        gcs_local_port_base=args.gcs_local_port_base,
+        gcs_remote_port=args.gcs_port,
+    )
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    try:
+        config = config_from_args(argv)
+    except ValueError as error:
+        print(f"sim_link: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        main(config)
+    except OSError as error:
+        print(f"sim_link: error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,228 @@
+"""A world of N simulated vehicles, each behind its own PX4-SITL-like MAVLink endpoint, run in
+(scaled) real time.
+
+All vehicles share one local NED frame whose origin is the home position; vehicle i starts on
+the ground ``spacing_m * i`` east of it, like a motion-capture arena where every vehicle
+reports in the same frame.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import selectors
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from sim_link.autopilot.controller import ControllerGains
+from sim_link.autopilot.px4 import AutopilotParams, Px4Autopilot
+from sim_link.autopilot.vehicle_sim import SimulatedVehicle
+from sim_link.mavlink_endpoint import Home, VehicleEndpoint
+from sim_link.physics.params import FixedLoad, Load, SlungLoad, _vector3, preset
+
+
+class LoadKind(enum.Enum):
+    NONE = "none"
+    FIXED = "fixed"
+    SLUNG = "slung"
+
+
+MAX_VEHICLES = 16
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything ``python -m sim_link`` can be told. Ports follow PX4 SITL for instance i."""
+
+    vehicles: int = 1
+    speed: float = 1.0
+    preset: str = "hummingbird"
+    load: LoadKind = LoadKind.SLUNG
+    load_mass_kg: float = 0.1
+    cable_length_m: float = 0.6
+    fixed_load_position_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.05)
+    cog_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    home: Home = field(default_factory=Home)
+    spacing_m: float = 2.0
+    dt_s: float = 0.001
+    tick_s: float = 0.004
+    bind_host: str = "0.0.0.0"
+    remote_host: str = "127.0.0.1"
+    offboard_remote_port_base: int = 14540
+    offboard_local_port_base: int = 14580
+    gcs_local_port_base: int = 18570
+    gcs_remote_port: int = 14550
+    duration_s: float | None = None
+    autopilot: AutopilotParams = field(default_factory=AutopilotParams)
+    gains: ControllerGains = field(default_factory=ControllerGains)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.vehicles <= MAX_VEHICLES:
+            raise ValueError(f"vehicles must be 1..{MAX_VEHICLES}, got {self.vehicles}")
+        if not (math.isfinite(self.speed) and 0.05 <= self.speed <= 50.0):
+            raise ValueError(f"speed must be in [0.05, 50], got {self.speed}")
+        preset(self.preset)
+        if not isinstance(self.load, LoadKind):
+            raise ValueError(f"load must be one of none, fixed, slung; got {self.load!r}")
+        _vector3("cog_offset_m", self.cog_offset_m)
+        steps = self.tick_s / self.dt_s
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(
+                f"tick_s ({self.tick_s}) must be a whole multiple of dt_s ({self.dt_s})"
+            )
+        if not (math.isfinite(self.spacing_m) and self.spacing_m >= 0.0):
+            raise ValueError(f"spacing_m must be >= 0, got {self.spacing_m}")
+        if self.duration_s is not None and not (
+            math.isfinite(self.duration_s) and self.duration_s > 0
+        ):
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+
+    def make_load(self) -> Load | None:
+        if self.load == LoadKind.SLUNG:
+            return SlungLoad(self.load_mass_kg, self.cable_length_m)
+        if self.load == LoadKind.FIXED:
+            return FixedLoad(self.load_mass_kg, self.fixed_load_position_frd_m)
+        return None
+
+
+class World:
+    """The N-vehicle simulation and its MAVLink endpoints. Use as a context manager."""
+
+    def __init__(self, config: WorldConfig) -> None:
+        self.config = config
+        self.t_s = 0.0
+        self.overruns = 0
+        self.endpoints: list[VehicleEndpoint] = []
+        self._steps_per_tick = round(config.tick_s / config.dt_s)
+        try:
+            for i in range(config.vehicles):
+                vehicle = SimulatedVehicle(
+                    preset(config.preset),
+                    config.make_load(),
+                    config.cog_offset_m,
+                    config.gains,
+                    config.dt_s,
+                )
+                vehicle.reset((0.0, config.spacing_m * i, 0.0))
+                autopilot = Px4Autopilot(vehicle, config.autopilot)
+                self.endpoints.append(
+                    VehicleEndpoint(
+                        i,
+                        autopilot,
+                        config.home,
+                        bind_host=config.bind_host,
+                        remote_host=config.remote_host,
+                        offboard_local_port=config.offboard_local_port_base + i,
+                        offboard_remote_port=config.offboard_remote_port_base + i,
+                        gcs_local_port=config.gcs_local_port_base + i,
+                        gcs_remote_port=config.gcs_remote_port,
+                    )
+                )
+        except BaseException:
+            self.close()
+            raise
+        self._selector = selectors.DefaultSelector()
+        for endpoint in self.endpoints:
+            for sock in endpoint.sockets():
+                self._selector.register(sock, selectors.EVENT_READ, endpoint)
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        selector = getattr(self, "_selector", None)
+        if selector is not None:
+            selector.close()
+        for endpoint in self.endpoints:
+            endpoint.close()
+
+    def tick(self) -> None:
+        """Advance the whole world by one tick of simulated time and publish telemetry."""
+        for endpoint in self.endpoints:
+            endpoint.autopilot.update(self.t_s)
+        for endpoint in self.endpoints:
+            endpoint.autopilot.vehicle.advance(self._steps_per_tick)
+        self.t_s += self.config.tick_s
+        for endpoint in self.endpoints:
+            endpoint.publish(self.t_s)
+
+    def service_sockets(self, timeout_s: float) -> None:
+        for key, _ in self._selector.select(max(0.0, timeout_s)):
+            endpoint: VehicleEndpoint = key.data
+            endpoint.receive(key.fileobj, self.t_s)  # type: ignore[arg-type]
+
+    def run(self, stop: threading.Event) -> None:
+        """Run in scaled real time until ``stop`` is set or the configured duration ends."""
+        speed = self.config.speed
+        wall_start = time.monotonic()
+        sim_start = self.t_s
+        while not stop.is_set():
+            if self.config.duration_s is not None and self.t_s >= self.config.duration_s:
+                break
+            self.tick()
+            target = wall_start + (self.t_s - sim_start) / speed
+            while True:
+                remaining = target - time.monotonic()
+                if remaining <= 0.0:
+                    break
+                self.service_sockets(remaining)
+            self.service_sockets(0.0)
+            if time.monotonic() - target > 0.25:
+                # Fell behind (machine busy): resynchronize rather than sprint to catch up.
+                self.overruns += 1
+                wall_start = time.monotonic()
+                sim_start = self.t_s
+
+    def stats(self) -> dict[str, object]:
+        vehicles = []
+        for endpoint in self.endpoints:
+            links = {link.name: vars(link.stats).copy() for link in endpoint.links}
+            vehicles.append(
+                {
+                    "id": endpoint.system_id,
+                    "links": links,
+                    "counters": dict(endpoint.autopilot.counters),
+                }
+            )
+        return {"t_s": round(self.t_s, 3), "overruns": self.overruns, "vehicles": vehicles}
+
+
+def main(config: WorldConfig) -> None:
+    """Run the world until SIGINT/SIGTERM (or ``config.duration_s``), then close every socket."""
+    stop = threading.Event()
+
+    def request_stop(signum: int, _frame: object) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with World(config) as world:
+            ports = ", ".join(
+                f"vehicle {e.system_id}: "
+                + ", ".join(
+                    f"{link.name} udp {link.sock.getsockname()[1]}->{link.remote[1]}"
+                    for link in e.links
+                )
+                for e in world.endpoints
+            )
+            print(
+                f"sim_link: {config.vehicles} vehicle(s), load {config.load.value}, "
+                f"speed x{config.speed}; {ports}",
+                file=sys.stderr,
+                flush=True,
+            )
+            world.run(stop)
+            print(
+                f"sim_link: stopped at t={world.t_s:.2f} s; {world.stats()}",
+                file=sys.stderr,
+                flush=True,
+            )
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
