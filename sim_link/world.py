@@ -68,6 +68,7 @@ class WorldConfig:
         if not isinstance(self.load, LoadKind):
             raise ValueError(f"load must be one of none, fixed, slung; got {self.load!r}")
         _vector3("cog_offset_m", self.cog_offset_m)
+        self.make_load()  # raises ValueError naming the load field
         steps = self.tick_s / self.dt_s
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(

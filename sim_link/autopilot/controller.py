@@ -348,20 +348,22 @@ def controller_update(
         if math.isfinite(vel_sp[2]):
             vel_sp[2] = min(max(vel_sp[2], -c[C_VEL_MAX_UP]), c[C_VEL_MAX_DN])
         primed = cs[CS_PRIMED] > 0.5
+        vel_err = np.zeros(3)
         for i in range(3):
             acc_ff = sp[SP_ACC + i]
             if not math.isfinite(acc_ff):
                 acc_ff = 0.0
             if math.isfinite(vel_sp[i]):
-                err = vel_sp[i] - x[dyn.VX + i]
+                vel_err[i] = vel_sp[i] - x[dyn.VX + i]
                 dvel = 0.0
                 if primed:
                     dvel = (x[dyn.VX + i] - cs[CS_PREV_VEL + i]) / dt
-                integral = cs[CS_VEL_INT + i] + c[C_VEL_I + i] * err * dt
-                lim = c[C_VEL_INT_LIM]
-                integral = min(max(integral, -lim), lim)
-                cs[CS_VEL_INT + i] = integral
-                acc_sp[i] = c[C_VEL_P + i] * err + integral - c[C_VEL_D + i] * dvel + acc_ff
+                acc_sp[i] = (
+                    c[C_VEL_P + i] * vel_err[i]
+                    + cs[CS_VEL_INT + i]
+                    - c[C_VEL_D + i] * dvel
+                    + acc_ff
+                )
             else:
                 cs[CS_VEL_INT + i] = 0.0
                 acc_sp[i] = acc_ff
@@ -370,14 +372,26 @@ def controller_update(
         f0 = acc_sp[0]
         f1 = acc_sp[1]
         f2 = acc_sp[2] - g
+        vertical_saturated = False
         if f2 > -0.1 * g:
             f2 = -0.1 * g  # never ask to push down: keep some upward thrust
+            vertical_saturated = True
         # Tilt limit: shrink the horizontal part.
         horizontal = math.sqrt(f0 * f0 + f1 * f1)
         max_horizontal = -f2 * math.tan(c[C_TILT_MAX])
-        if horizontal > max_horizontal:
+        tilt_saturated = horizontal > max_horizontal
+        if tilt_saturated:
             f0 *= max_horizontal / horizontal
             f1 *= max_horizontal / horizontal
+        # Anti-windup: integrate only the axes that are not saturated (PX4 does likewise).
+        lim = c[C_VEL_INT_LIM]
+        for i in range(3):
+            if not math.isfinite(vel_sp[i]):
+                continue
+            if (i < 2 and tilt_saturated) or (i == 2 and vertical_saturated):
+                continue
+            integral = cs[CS_VEL_INT + i] + c[C_VEL_I + i] * vel_err[i] * dt
+            cs[CS_VEL_INT + i] = min(max(integral, -lim), lim)
         norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         bz = np.array([-f0 / norm, -f1 / norm, -f2 / norm])
         thrust = c[C_MASS] * norm
@@ -482,6 +496,43 @@ LOG_QUAT = 13
 NLOG = 17
 
 
+@njit(cache=True)
+def _track_one(
+    x: np.ndarray,
+    p: np.ndarray,
+    c: np.ndarray,
+    references: np.ndarray,
+    steps_per_sample: int,
+    dt: float,
+    decimation: int,
+    log: np.ndarray,
+) -> None:
+    # Own function so each parallel rollout allocates its own work arrays (prange may hoist
+    # allocations written in its body and share them between threads).
+    cs = np.zeros(NCS)
+    pos = np.empty(3)
+    vel = np.empty(3)
+    step = 0
+    for k in range(references.shape[0]):
+        step = run_closed_loop(x, p, cs, c, references[k], steps_per_sample, dt, decimation, step)
+        for i in range(3):
+            log[k, LOG_POS + i] = x[dyn.PX + i]
+            log[k, LOG_VEL + i] = x[dyn.VX + i]
+        log[k, LOG_LOAD_ANGLES] = x[dyn.LOAD_PHI]
+        log[k, LOG_LOAD_ANGLES + 1] = x[dyn.LOAD_THETA]
+        log[k, LOG_LOAD_RATES] = x[dyn.LOAD_DPHI]
+        log[k, LOG_LOAD_RATES + 1] = x[dyn.LOAD_DTHETA]
+        if p[dyn.P_LOAD_MASS] > 0.0:
+            dyn.load_kinematics(x, p, pos, vel)
+        else:
+            for i in range(3):
+                pos[i] = x[dyn.PX + i]
+        for i in range(3):
+            log[k, LOG_LOAD_POS + i] = pos[i]
+        for i in range(4):
+            log[k, LOG_QUAT + i] = x[dyn.QW + i]
+
+
 @njit(cache=True, parallel=True)
 def track_batch(
     x0: np.ndarray,
@@ -497,35 +548,9 @@ def track_batch(
 
     ``x0`` is (batch, NX) and is advanced in place; each reference sample is held for
     ``steps_per_sample`` plant steps and the state after it goes to ``log[b, k]`` (NLOG
-    columns). ``p`` is one shared parameter vector or one per rollout (batch, NP).
+    columns). ``p`` is (1, NP) shared by all rollouts or (batch, NP), one per rollout.
     """
     batch = x0.shape[0]
-    samples = references.shape[1]
-    per_rollout_params = p.ndim == 2
+    stride = 0 if p.shape[0] == 1 else 1
     for b in prange(batch):
-        x = x0[b]
-        pb = p[b] if per_rollout_params else p[0]
-        cs = np.zeros(NCS)
-        pos = np.empty(3)
-        vel = np.empty(3)
-        step = 0
-        for k in range(samples):
-            step = run_closed_loop(
-                x, pb, cs, c, references[b, k], steps_per_sample, dt, decimation, step
-            )
-            for i in range(3):
-                log[b, k, LOG_POS + i] = x[dyn.PX + i]
-                log[b, k, LOG_VEL + i] = x[dyn.VX + i]
-            log[b, k, LOG_LOAD_ANGLES] = x[dyn.LOAD_PHI]
-            log[b, k, LOG_LOAD_ANGLES + 1] = x[dyn.LOAD_THETA]
-            log[b, k, LOG_LOAD_RATES] = x[dyn.LOAD_DPHI]
-            log[b, k, LOG_LOAD_RATES + 1] = x[dyn.LOAD_DTHETA]
-            if pb[dyn.P_LOAD_MASS] > 0.0:
-                dyn.load_kinematics(x, pb, pos, vel)
-            else:
-                for i in range(3):
-                    pos[i] = x[dyn.PX + i]
-            for i in range(3):
-                log[b, k, LOG_LOAD_POS + i] = pos[i]
-            for i in range(4):
-                log[b, k, LOG_QUAT + i] = x[dyn.QW + i]
+        _track_one(x0[b], p[b * stride], c, references[b], steps_per_sample, dt, decimation, log[b])

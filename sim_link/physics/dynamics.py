@@ -208,189 +208,315 @@ def rotor_wrench(x: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
         out[3] += _ROTOR_DIR[i] * km * w * w
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False, error_model="numpy")
 def derivative(
     x: np.ndarray, p: np.ndarray, input_mode: int, u: np.ndarray, dx: np.ndarray
 ) -> None:
-    """Time derivative of the state vector ``x`` under input ``u`` (see INPUT_*)."""
-    R = np.empty((3, 3))
-    norm = math.sqrt(x[QW] * x[QW] + x[QX] * x[QX] + x[QY] * x[QY] + x[QZ] * x[QZ])
-    q = np.empty(4)
-    for i in range(4):
-        q[i] = x[QW + i] / norm
-    rotation_matrix(q, R)
-    w = _vec3(x, WX)
-    v = _vec3(x, VX)
+    """Time derivative of the state vector ``x`` under input ``u`` (see INPUT_*).
 
-    # Propulsion.
-    wrench = np.empty(4)
-    dx[ROTOR0 : ROTOR0 + 4] = 0.0
+    Written with scalars and one 8x9 work array: small-array allocations and BLAS calls would
+    otherwise cost more than the arithmetic.
+    """
+    qn = 1.0 / math.sqrt(x[QW] * x[QW] + x[QX] * x[QX] + x[QY] * x[QY] + x[QZ] * x[QZ])
+    qw, qx, qy, qz = x[QW] * qn, x[QX] * qn, x[QY] * qn, x[QZ] * qn
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    wx, wy, wz = x[WX], x[WY], x[WZ]
+    vx, vy, vz = x[VX], x[VY], x[VZ]
+
+    # Propulsion: thrust along -z body and torque, from rotor speeds or given directly.
     if input_mode == INPUT_MOTORS:
-        rotor_wrench(x, p, wrench)
+        a = p[P_ROTOR_XY]
+        kt = p[P_KT]
+        km = p[P_KM]
+        w_lo = p[P_W_MIN]
+        w_hi = p[P_W_MAX]
+        thrust = 0.0
+        tau_x = 0.0
+        tau_y = 0.0
+        tau_z = 0.0
         for i in range(4):
-            cmd = min(max(u[i], p[P_W_MIN]), p[P_W_MAX])
+            w = min(max(x[ROTOR0 + i], w_lo), w_hi)
+            f = kt * w * w
+            thrust += f
+            tau_x -= _ROTOR_SY[i] * a * f
+            tau_y += _ROTOR_SX[i] * a * f
+            tau_z += _ROTOR_DIR[i] * km * w * w
+            cmd = min(max(u[i], w_lo), w_hi)
             dx[ROTOR0 + i] = (cmd - x[ROTOR0 + i]) / p[P_TAU_MOTOR]
     else:
-        wrench[:] = u[:4]
+        thrust, tau_x, tau_y, tau_z = u[0], u[1], u[2], u[3]
+        for i in range(4):
+            dx[ROTOR0 + i] = 0.0
 
     m = p[P_MASS]
     g = p[P_GRAVITY]
-    rg = _vec3(p, P_COG)
-    inertia_o = _mat3(p, P_INERTIA)
+    gx, gy, gz = p[P_COG], p[P_COG + 1], p[P_COG + 2]
 
-    # Body-frame force and torque at the origin: thrust along -z, the seed's damping D nu.
-    v_body = _mtv(R, v)
-    force_body = np.empty(3)
-    force_body[0] = -p[P_DAMP_LIN] * v_body[0]
-    force_body[1] = -p[P_DAMP_LIN + 1] * v_body[1]
-    force_body[2] = -wrench[0] - p[P_DAMP_LIN + 2] * v_body[2]
-    torque_body = np.empty(3)
-    for i in range(3):
-        torque_body[i] = wrench[1 + i] - p[P_DAMP_ANG + i] * w[i]
+    # Body-frame force at the origin (thrust and the seed's damping D nu) and torque.
+    vbx = r00 * vx + r10 * vy + r20 * vz
+    vby = r01 * vx + r11 * vy + r21 * vz
+    vbz = r02 * vx + r12 * vy + r22 * vz
+    fbx = -p[P_DAMP_LIN] * vbx
+    fby = -p[P_DAMP_LIN + 1] * vby
+    fbz = -thrust - p[P_DAMP_LIN + 2] * vbz
+    tbx = tau_x - p[P_DAMP_ANG] * wx
+    tby = tau_y - p[P_DAMP_ANG + 1] * wy
+    tbz = tau_z - p[P_DAMP_ANG + 2] * wz
 
     has_load = p[P_LOAD_MASS] > 0.0 and x[LOAD_TAUT] > 0.5
     n = 8 if has_load else 6
-    M = np.zeros((8, 8))
-    Q = np.zeros(8)
+    ws = np.zeros((8, 9))  # mass matrix | right-hand side
 
-    # Rigid body, written about the origin (seed 2.5, 2.8, 2.11).
-    srg = np.zeros((3, 3))  # S(r_G): S(a) b = a x b
-    srg[0, 1] = -rg[2]
-    srg[0, 2] = rg[1]
-    srg[1, 0] = rg[2]
-    srg[1, 2] = -rg[0]
-    srg[2, 0] = -rg[1]
-    srg[2, 1] = rg[0]
-    coupling = -m * _mm(R, srg)  # d(v_G)/d(omega) scaled by m
+    # Rigid body (seed 2.5, 2.8, 2.11): M = [[m I, -m R S(r_G)], [sym, I_o]].
+    rs00 = r01 * gz - r02 * gy  # (R S(r_G)), column by column
+    rs10 = r11 * gz - r12 * gy
+    rs20 = r21 * gz - r22 * gy
+    rs01 = -r00 * gz + r02 * gx
+    rs11 = -r10 * gz + r12 * gx
+    rs21 = -r20 * gz + r22 * gx
+    rs02 = r00 * gy - r01 * gx
+    rs12 = r10 * gy - r11 * gx
+    rs22 = r20 * gy - r21 * gx
+    ws[0, 0] = m
+    ws[1, 1] = m
+    ws[2, 2] = m
+    ws[0, 3] = ws[3, 0] = -m * rs00
+    ws[1, 3] = ws[3, 1] = -m * rs10
+    ws[2, 3] = ws[3, 2] = -m * rs20
+    ws[0, 4] = ws[4, 0] = -m * rs01
+    ws[1, 4] = ws[4, 1] = -m * rs11
+    ws[2, 4] = ws[4, 2] = -m * rs21
+    ws[0, 5] = ws[5, 0] = -m * rs02
+    ws[1, 5] = ws[5, 1] = -m * rs12
+    ws[2, 5] = ws[5, 2] = -m * rs22
     for i in range(3):
-        M[i, i] = m
         for j in range(3):
-            M[i, 3 + j] = coupling[i, j]
-            M[3 + j, i] = coupling[i, j]
-            M[3 + i, 3 + j] = inertia_o[i, j]
-    inertia_g = _inertia_about_cog(inertia_o, m, rg)
-    tmp = np.empty(3)
-    tmp2 = np.empty(3)
-    _cross(w, rg, tmp)
-    _cross(w, tmp, tmp2)  # omega x (omega x r_G)
-    centripetal_ned = _mv(R, tmp2)
-    gravity_body = R[2, :] * (m * g)  # R^T (0, 0, m g)
-    force_ned = _mv(R, force_body)
-    for i in range(3):
-        Q[i] = force_ned[i] - m * centripetal_ned[i]
-    Q[2] += m * g
-    gyro = np.empty(3)
-    _cross(w, _mv(inertia_g, w), gyro)
-    rot_terms = np.empty(3)
-    for i in range(3):
-        rot_terms[i] = gravity_body[i] - m * tmp2[i]
-    _cross(rg, rot_terms, tmp)
-    for i in range(3):
-        Q[3 + i] = torque_body[i] - gyro[i] + tmp[i]
+            ws[3 + i, 3 + j] = p[P_INERTIA + 3 * i + j]
+    # Inertia about the CoG, for the gyroscopic term.
+    g2 = gx * gx + gy * gy + gz * gz
+    i00 = p[P_INERTIA] + m * (gx * gx - g2)
+    i01 = p[P_INERTIA + 1] + m * gx * gy
+    i02 = p[P_INERTIA + 2] + m * gx * gz
+    i11 = p[P_INERTIA + 4] + m * (gy * gy - g2)
+    i12 = p[P_INERTIA + 5] + m * gy * gz
+    i22 = p[P_INERTIA + 8] + m * (gz * gz - g2)
+    hx = i00 * wx + i01 * wy + i02 * wz
+    hy = i01 * wx + i11 * wy + i12 * wz
+    hz = i02 * wx + i12 * wy + i22 * wz
+    # c = omega x (omega x r_G), body frame
+    ax_ = wy * gz - wz * gy
+    ay_ = wz * gx - wx * gz
+    az_ = wx * gy - wy * gx
+    cx = wy * az_ - wz * ay_
+    cy = wz * ax_ - wx * az_
+    cz = wx * ay_ - wy * ax_
+    # Gravity in the body frame, m g R^T e_z.
+    gbx = m * g * r20
+    gby = m * g * r21
+    gbz = m * g * r22
+    ex = fbx - m * cx
+    ey = fby - m * cy
+    ez = fbz - m * cz
+    ws[0, 8] = r00 * ex + r01 * ey + r02 * ez
+    ws[1, 8] = r10 * ex + r11 * ey + r12 * ez
+    ws[2, 8] = r20 * ex + r21 * ey + r22 * ez + m * g
+    ux = gbx - m * cx
+    uy = gby - m * cy
+    uz = gbz - m * cz
+    ws[3, 8] = tbx - (wy * hz - wz * hy) + (gy * uz - gz * uy)
+    ws[4, 8] = tby - (wz * hx - wx * hz) + (gz * ux - gx * uz)
+    ws[5, 8] = tbz - (wx * hy - wy * hx) + (gx * uy - gy * ux)
 
+    dphi = x[LOAD_DPHI]
+    dtheta = x[LOAD_DTHETA]
     if has_load:
-        m_load = p[P_LOAD_MASS]
+        ml = p[P_LOAD_MASS]
         cable = p[P_CABLE]
-        phi = x[LOAD_PHI]
-        theta = x[LOAD_THETA]
-        dphi = x[LOAD_DPHI]
-        dtheta = x[LOAD_DTHETA]
-        cphi, sphi = math.cos(phi), math.sin(phi)
-        cth, sth = math.cos(theta), math.sin(theta)
-        e = np.array([cphi * sth, -sphi, cth * cphi])
-        e_phi = np.array([-sphi * sth, -cphi, -cth * sphi])
-        e_theta = np.array([cphi * cth, 0.0, -sth * cphi])
-        e_phiphi = np.array([-cphi * sth, sphi, -cth * cphi])
-        e_phitheta = np.array([-sphi * cth, 0.0, sth * sphi])
-        e_thetatheta = np.array([-cphi * sth, 0.0, -cth * cphi])
-        s = _vec3(p, P_SUSPENSION) + cable * e
-        s_dot = cable * (e_phi * dphi + e_theta * dtheta)
-        s_ddot_v = cable * (
-            e_phiphi * dphi * dphi
-            + 2.0 * e_phitheta * dphi * dtheta
-            + e_thetatheta * dtheta * dtheta
-        )
-        # Jacobian of the load velocity (NED) with respect to u.
-        J = np.zeros((3, 8))
-        ss = np.zeros((3, 3))
-        ss[0, 1] = -s[2]
-        ss[0, 2] = s[1]
-        ss[1, 0] = s[2]
-        ss[1, 2] = -s[0]
-        ss[2, 0] = -s[1]
-        ss[2, 1] = s[0]
-        rs = _mm(R, ss)
-        re_phi = _mv(R, e_phi)
-        re_theta = _mv(R, e_theta)
-        for i in range(3):
-            J[i, i] = 1.0
-            for j in range(3):
-                J[i, 3 + j] = -rs[i, j]
-            J[i, 6] = cable * re_phi[i]
-            J[i, 7] = cable * re_theta[i]
-        # Velocity-product part of the load acceleration.
-        _cross(w, s, tmp)
-        _cross(w, tmp, tmp2)
-        _cross(w, s_dot, tmp)
-        b_body = tmp2 + 2.0 * tmp + s_ddot_v
-        b_load = _mv(R, b_body)
-        f_load = -m_load * b_load
-        f_load[2] += m_load * g
-        for i in range(8):
-            acc = 0.0
-            for k in range(3):
-                acc += J[k, i] * f_load[k]
-            Q[i] += acc
-            for j in range(8):
-                mij = 0.0
-                for k in range(3):
-                    mij += J[k, i] * J[k, j]
-                M[i, j] += m_load * mij
+        cphi, sphi = math.cos(x[LOAD_PHI]), math.sin(x[LOAD_PHI])
+        cth, sth = math.cos(x[LOAD_THETA]), math.sin(x[LOAD_THETA])
+        # e and its derivatives with respect to (phi, theta), suspension (= body) frame.
+        e0, e1, e2 = cphi * sth, -sphi, cth * cphi
+        ep0, ep1, ep2 = -sphi * sth, -cphi, -cth * sphi
+        et0, et1, et2 = cphi * cth, 0.0, -sth * cphi
+        sx = p[P_SUSPENSION] + cable * e0
+        sy = p[P_SUSPENSION + 1] + cable * e1
+        sz = p[P_SUSPENSION + 2] + cable * e2
+        sdx = cable * (ep0 * dphi + et0 * dtheta)
+        sdy = cable * (ep1 * dphi + et1 * dtheta)
+        sdz = cable * (ep2 * dphi + et2 * dtheta)
+        # Second-order part of s'': l (e_pp dphi^2 + 2 e_pt dphi dtheta + e_tt dtheta^2).
+        pp = dphi * dphi
+        pt = 2.0 * dphi * dtheta
+        tt = dtheta * dtheta
+        sddx = cable * (-cphi * sth * pp - sphi * cth * pt - cphi * sth * tt)
+        sddy = cable * (sphi * pp)
+        sddz = cable * (-cth * cphi * pp + sth * sphi * pt - cth * cphi * tt)
+        # b = omega x (omega x s) + 2 omega x s' + (second-order s''), body frame.
+        kx = wy * sz - wz * sy
+        ky = wz * sx - wx * sz
+        kz = wx * sy - wy * sx
+        bx = (wy * kz - wz * ky) + 2.0 * (wy * sdz - wz * sdy) + sddx
+        by = (wz * kx - wx * kz) + 2.0 * (wz * sdx - wx * sdz) + sddy
+        bz = (wx * ky - wy * kx) + 2.0 * (wx * sdy - wy * sdx) + sddz
+        # Force on the load minus its inertia, body frame: m_L (g R^T e_z - b).
+        flx = ml * (g * r20 - bx)
+        fly = ml * (g * r21 - by)
+        flz = ml * (g * r22 - bz)
+        # J = [I, -R S(s), l R e_phi, l R e_theta]; J^T J and J^T f in closed form.
+        rss00 = r01 * sz - r02 * sy
+        rss10 = r11 * sz - r12 * sy
+        rss20 = r21 * sz - r22 * sy
+        rss01 = -r00 * sz + r02 * sx
+        rss11 = -r10 * sz + r12 * sx
+        rss21 = -r20 * sz + r22 * sx
+        rss02 = r00 * sy - r01 * sx
+        rss12 = r10 * sy - r11 * sx
+        rss22 = r20 * sy - r21 * sx
+        rep0 = cable * (r00 * ep0 + r01 * ep1 + r02 * ep2)
+        rep1 = cable * (r10 * ep0 + r11 * ep1 + r12 * ep2)
+        rep2 = cable * (r20 * ep0 + r21 * ep1 + r22 * ep2)
+        ret0 = cable * (r00 * et0 + r01 * et1 + r02 * et2)
+        ret1 = cable * (r10 * et0 + r11 * et1 + r12 * et2)
+        ret2 = cable * (r20 * et0 + r21 * et1 + r22 * et2)
+        ws[0, 0] += ml
+        ws[1, 1] += ml
+        ws[2, 2] += ml
+        ws[0, 3] -= ml * rss00
+        ws[1, 3] -= ml * rss10
+        ws[2, 3] -= ml * rss20
+        ws[0, 4] -= ml * rss01
+        ws[1, 4] -= ml * rss11
+        ws[2, 4] -= ml * rss21
+        ws[0, 5] -= ml * rss02
+        ws[1, 5] -= ml * rss12
+        ws[2, 5] -= ml * rss22
+        ws[3, 0] = ws[0, 3]
+        ws[3, 1] = ws[1, 3]
+        ws[3, 2] = ws[2, 3]
+        ws[4, 0] = ws[0, 4]
+        ws[4, 1] = ws[1, 4]
+        ws[4, 2] = ws[2, 4]
+        ws[5, 0] = ws[0, 5]
+        ws[5, 1] = ws[1, 5]
+        ws[5, 2] = ws[2, 5]
+        ws[0, 6] = ws[6, 0] = ml * rep0
+        ws[1, 6] = ws[6, 1] = ml * rep1
+        ws[2, 6] = ws[6, 2] = ml * rep2
+        ws[0, 7] = ws[7, 0] = ml * ret0
+        ws[1, 7] = ws[7, 1] = ml * ret1
+        ws[2, 7] = ws[7, 2] = ml * ret2
+        s2 = sx * sx + sy * sy + sz * sz
+        ws[3, 3] += ml * (s2 - sx * sx)
+        ws[4, 4] += ml * (s2 - sy * sy)
+        ws[5, 5] += ml * (s2 - sz * sz)
+        ws[3, 4] -= ml * sx * sy
+        ws[4, 3] -= ml * sx * sy
+        ws[3, 5] -= ml * sx * sz
+        ws[5, 3] -= ml * sx * sz
+        ws[4, 5] -= ml * sy * sz
+        ws[5, 4] -= ml * sy * sz
+        lep0, lep1, lep2 = cable * ep0, cable * ep1, cable * ep2
+        let0, let1, let2 = cable * et0, cable * et1, cable * et2
+        ws[3, 6] = ws[6, 3] = ml * (sy * lep2 - sz * lep1)
+        ws[4, 6] = ws[6, 4] = ml * (sz * lep0 - sx * lep2)
+        ws[5, 6] = ws[6, 5] = ml * (sx * lep1 - sy * lep0)
+        ws[3, 7] = ws[7, 3] = ml * (sy * let2 - sz * let1)
+        ws[4, 7] = ws[7, 4] = ml * (sz * let0 - sx * let2)
+        ws[5, 7] = ws[7, 5] = ml * (sx * let1 - sy * let0)
+        ws[6, 6] = ml * (lep0 * lep0 + lep1 * lep1 + lep2 * lep2)
+        ws[6, 7] = ws[7, 6] = ml * (lep0 * let0 + lep1 * let1 + lep2 * let2)
+        ws[7, 7] = ml * (let0 * let0 + let1 * let1 + let2 * let2)
+        ws[0, 8] += r00 * flx + r01 * fly + r02 * flz
+        ws[1, 8] += r10 * flx + r11 * fly + r12 * flz
+        ws[2, 8] += r20 * flx + r21 * fly + r22 * flz
+        ws[3, 8] += sy * flz - sz * fly
+        ws[4, 8] += sz * flx - sx * flz
+        ws[5, 8] += sx * fly - sy * flx
+        ws[6, 8] = lep0 * flx + lep1 * fly + lep2 * flz
+        ws[7, 8] = let0 * flx + let1 * fly + let2 * flz
 
     if p[P_HOLD_VEHICLE] > 0.5:
-        dx[PX : WZ + 1] = 0.0
-        dx[QW : QZ + 1] = 0.0
-        dx[ROTOR0 : ROTOR0 + 4] = 0.0
+        for i in range(LOAD_PHI):
+            dx[i] = 0.0
         if has_load:
-            a2 = np.empty((2, 2))
-            b2 = np.empty(2)
-            for i in range(2):
-                b2[i] = Q[6 + i]
-                for j in range(2):
-                    a2[i, j] = M[6 + i, 6 + j]
-            _solve_in_place(a2, b2, 2)
+            det = ws[6, 6] * ws[7, 7] - ws[6, 7] * ws[7, 6]
             dx[LOAD_PHI] = dphi
             dx[LOAD_THETA] = dtheta
-            dx[LOAD_DPHI] = b2[0]
-            dx[LOAD_DTHETA] = b2[1]
+            dx[LOAD_DPHI] = (ws[7, 7] * ws[6, 8] - ws[6, 7] * ws[7, 8]) / det
+            dx[LOAD_DTHETA] = (ws[6, 6] * ws[7, 8] - ws[7, 6] * ws[6, 8]) / det
         else:
-            dx[LOAD_PHI : LOAD_DTHETA + 1] = 0.0
-        dx[LOAD_TAUT:] = 0.0
+            for i in range(LOAD_PHI, LOAD_DTHETA + 1):
+                dx[i] = 0.0
+        for i in range(LOAD_TAUT, NX):
+            dx[i] = 0.0
         return
 
-    _solve_in_place(M, Q, n)
-    dx[PX] = v[0]
-    dx[PY] = v[1]
-    dx[PZ] = v[2]
-    dx[VX] = Q[0]
-    dx[VY] = Q[1]
-    dx[VZ] = Q[2]
+    _solve_augmented(ws, n)
+    dx[PX] = vx
+    dx[PY] = vy
+    dx[PZ] = vz
+    dx[VX] = ws[0, 8]
+    dx[VY] = ws[1, 8]
+    dx[VZ] = ws[2, 8]
     # Quaternion kinematics: dq/dt = 0.5 q (x) (0, omega).
-    dx[QW] = 0.5 * (-q[1] * w[0] - q[2] * w[1] - q[3] * w[2])
-    dx[QX] = 0.5 * (q[0] * w[0] + q[2] * w[2] - q[3] * w[1])
-    dx[QY] = 0.5 * (q[0] * w[1] + q[3] * w[0] - q[1] * w[2])
-    dx[QZ] = 0.5 * (q[0] * w[2] + q[1] * w[1] - q[2] * w[0])
-    dx[WX] = Q[3]
-    dx[WY] = Q[4]
-    dx[WZ] = Q[5]
+    dx[QW] = 0.5 * (-qx * wx - qy * wy - qz * wz)
+    dx[QX] = 0.5 * (qw * wx + qy * wz - qz * wy)
+    dx[QY] = 0.5 * (qw * wy + qz * wx - qx * wz)
+    dx[QZ] = 0.5 * (qw * wz + qx * wy - qy * wx)
+    dx[WX] = ws[3, 8]
+    dx[WY] = ws[4, 8]
+    dx[WZ] = ws[5, 8]
     if has_load:
-        dx[LOAD_PHI] = x[LOAD_DPHI]
-        dx[LOAD_THETA] = x[LOAD_DTHETA]
-        dx[LOAD_DPHI] = Q[6]
-        dx[LOAD_DTHETA] = Q[7]
+        dx[LOAD_PHI] = dphi
+        dx[LOAD_THETA] = dtheta
+        dx[LOAD_DPHI] = ws[6, 8]
+        dx[LOAD_DTHETA] = ws[7, 8]
     else:
-        dx[LOAD_PHI : LOAD_DTHETA + 1] = 0.0
-    dx[LOAD_TAUT:] = 0.0
+        for i in range(LOAD_PHI, LOAD_DTHETA + 1):
+            dx[i] = 0.0
+    for i in range(LOAD_TAUT, NX):
+        dx[i] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _solve_augmented(a: np.ndarray, n: int) -> None:
+    """Solve a[:n, :n] y = a[:n, 8] by Gaussian elimination with partial pivoting; the
+    solution replaces column 8."""
+    for col in range(n):
+        pivot = col
+        best = abs(a[col, col])
+        for row in range(col + 1, n):
+            if abs(a[row, col]) > best:
+                best = abs(a[row, col])
+                pivot = row
+        if pivot != col:
+            for k in range(col, n):
+                tmp = a[col, k]
+                a[col, k] = a[pivot, k]
+                a[pivot, k] = tmp
+            tmp = a[col, 8]
+            a[col, 8] = a[pivot, 8]
+            a[pivot, 8] = tmp
+        inv = 1.0 / a[col, col]
+        for row in range(col + 1, n):
+            factor = a[row, col] * inv
+            if factor != 0.0:
+                for k in range(col + 1, n):
+                    a[row, k] -= factor * a[col, k]
+                a[row, 8] -= factor * a[col, 8]
+    for row in range(n - 1, -1, -1):
+        acc = a[row, 8]
+        for k in range(row + 1, n):
+            acc -= a[row, k] * a[k, 8]
+        a[row, 8] = acc / a[row, row]
 
 
 @njit(cache=True)
@@ -553,11 +679,12 @@ def apply_contacts(x: np.ndarray, p: np.ndarray) -> None:
 @njit(cache=True)
 def rk4_step(x: np.ndarray, p: np.ndarray, input_mode: int, u: np.ndarray, dt: float) -> None:
     """Advance ``x`` in place by one classical Runge-Kutta step, then apply contact events."""
-    k1 = np.empty(NX)
-    k2 = np.empty(NX)
-    k3 = np.empty(NX)
-    k4 = np.empty(NX)
-    xt = np.empty(NX)
+    work = np.empty((5, NX))
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    xt = work[4]
     derivative(x, p, input_mode, u, k1)
     for i in range(NX):
         xt[i] = x[i] + 0.5 * dt * k1[i]

@@ -1,0 +1,113 @@
+"""Entry points as a user runs them: separate processes, clear errors, clean exits."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_sim_link_help_names_the_ports() -> None:
+    result = run("-m", "sim_link", "--help")
+    assert result.returncode == 0
+    assert "14540" in result.stdout and "--vehicles" in result.stdout
+
+
+def test_sim_link_rejects_bad_arguments_naming_the_field() -> None:
+    result = run("-m", "sim_link", "--vehicles", "0")
+    assert result.returncode == 2
+    assert "vehicles must be 1..16" in result.stderr
+    result = run("-m", "sim_link", "--speed", "nan")
+    assert result.returncode == 2 and "speed" in result.stderr
+    result = run("-m", "sim_link", "--cable-length-m", "0", "--duration-s", "1")
+    assert result.returncode == 2 and "cable_length_m must be > 0" in result.stderr
+
+
+def test_sim_link_runs_headless_for_a_duration_and_exits_cleanly(tmp_path) -> None:
+    result = run(
+        "-m",
+        "sim_link",
+        "--duration-s",
+        "0.5",
+        "--speed",
+        "5",
+        "--offboard-port-base",
+        "24540",
+        "--local-port-base",
+        "24580",
+        "--gcs-local-port-base",
+        "28570",
+        "--gcs-port",
+        "24550",
+    )
+    assert result.returncode == 0, result.stderr
+    assert "stopped at t=0.50" in result.stderr
+
+
+def test_sim_link_stops_on_sigint() -> None:
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_link",
+            "--offboard-port-base",
+            "24640",
+            "--local-port-base",
+            "24680",
+            "--gcs-local-port-base",
+            "28670",
+            "--gcs-port",
+            "24650",
+        ],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stderr is not None
+        first_line = process.stderr.readline()
+        assert first_line.startswith("sim_link: 1 vehicle(s)")
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=10) == 0
+        assert "stopped at" in process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+def test_a_busy_port_gives_an_actionable_error() -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
+        blocker.bind(("0.0.0.0", 24780))
+        result = run("-m", "sim_link", "--local-port-base", "24780", "--duration-s", "0.1")
+    assert result.returncode == 1
+    assert "cannot bind UDP 0.0.0.0:24780" in result.stderr
+    assert "another sim_link or PX4 SITL" in result.stderr
+
+
+def test_bench_plant_prints_one_json_object() -> None:
+    result = run(
+        "-m", "groundstation", "bench", "plant", "--json", "--steps", "5000", "--batch", "8"
+    )
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    for key in (
+        "plant_steps_per_s",
+        "batch_vehicle_steps_per_s",
+        "rk4_vs_dop853_max_position_error_m",
+    ):
+        assert key in report
+    assert report["plant_steps_per_s"] > 0
+    assert report["rk4_vs_dop853_max_position_error_m"] < 1e-4

@@ -1,0 +1,169 @@
+"""The PX4-like cascade flying the plant in-process (no sockets): hover, steps, modes, limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim_link.autopilot import controller as ctl
+from sim_link.autopilot.vehicle_sim import BatchRollout, SimulatedVehicle, trajectory_setpoints
+from sim_link.physics import REFERENCE_SLUNG_LOAD, FixedLoad, hummingbird
+from sim_link.physics import dynamics as dyn
+
+
+def hovering(load=REFERENCE_SLUNG_LOAD) -> SimulatedVehicle:
+    vehicle = SimulatedVehicle(hummingbird, load)
+    vehicle.reset((0.0, 0.0, -1.5))
+    vehicle.state_vector[dyn.ROTOR0 : dyn.ROTOR0 + 4] = vehicle.plant.hover_rotor_speed_rad_s()
+    return vehicle
+
+
+def position_setpoint(north: float, east: float, down: float, yaw: float = 0.0) -> np.ndarray:
+    sp = ctl.new_setpoint(ctl.SetpointMode.TRAJECTORY)
+    sp[ctl.SP_POS : ctl.SP_POS + 3] = (north, east, down)
+    sp[ctl.SP_YAW] = yaw
+    return sp
+
+
+@pytest.mark.parametrize("load", [None, REFERENCE_SLUNG_LOAD, FixedLoad(0.1, (0.0, 0.0, 0.05))])
+def test_holds_hover_with_any_load(load) -> None:
+    vehicle = hovering(load)
+    vehicle.set_setpoint(position_setpoint(0.0, 0.0, -1.5))
+    vehicle.advance(5000)
+    state = vehicle.state
+    assert np.allclose(state.position_ned_m, (0.0, 0.0, -1.5), atol=0.01)
+    assert np.linalg.norm(state.velocity_ned_m_s) < 0.01
+
+
+def test_position_step_settles_within_px4_offboard_tolerance() -> None:
+    vehicle = hovering()
+    vehicle.set_setpoint(position_setpoint(2.0, -1.0, -2.5, yaw=math.radians(45)))
+    vehicle.advance(10_000)
+    state = vehicle.state
+    assert np.allclose(state.position_ned_m, (2.0, -1.0, -2.5), atol=0.1)
+    assert state.euler_rad[2] == pytest.approx(math.radians(45), abs=math.radians(2))
+
+
+def test_velocity_setpoint_tracks_and_acceleration_feedforward_accelerates() -> None:
+    sp = ctl.new_setpoint(ctl.SetpointMode.TRAJECTORY)
+    sp[ctl.SP_VEL : ctl.SP_VEL + 3] = (1.0, 0.5, 0.0)
+    sp[ctl.SP_YAW] = 0.0
+    vehicle = hovering(None)
+    vehicle.set_setpoint(sp)
+    vehicle.advance(10_000)  # the velocity PI's slow tail (PX4 gains) takes this long
+    assert np.allclose(vehicle.state.velocity_ned_m_s, (1.0, 0.5, 0.0), atol=0.02)
+    # With the slung load the vehicle swings about the commanded velocity: average one period.
+    vehicle = hovering()
+    vehicle.set_setpoint(sp)
+    vehicle.advance(10_000)
+    samples = []
+    for _ in range(155):
+        vehicle.advance(10)
+        samples.append(vehicle.state.velocity_ned_m_s)
+    assert np.allclose(np.mean(samples, axis=0), (1.0, 0.5, 0.0), atol=0.03)
+
+    vehicle = hovering()
+    sp = ctl.new_setpoint(ctl.SetpointMode.TRAJECTORY)
+    sp[ctl.SP_ACC : ctl.SP_ACC + 3] = (1.0, 0.0, 0.0)
+    sp[ctl.SP_POS + 2] = -1.5
+    vehicle.set_setpoint(sp)
+    vehicle.advance(2000)
+    # About 1 m/s^2 for 2 s (the load and the attitude loop take a little).
+    assert 1.5 < vehicle.state.velocity_ned_m_s[0] < 2.3
+
+
+def test_attitude_mode_tilts_and_rates_mode_yaws() -> None:
+    vehicle = hovering(None)
+    pitch = math.radians(-5.0)  # nose down accelerates north
+    sp = ctl.new_setpoint(ctl.SetpointMode.ATTITUDE)
+    sp[ctl.SP_QUAT : ctl.SP_QUAT + 4] = (math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0)
+    hover_fraction = hummingbird.mass_kg * 9.80665 / hummingbird.max_total_thrust_n
+    sp[ctl.SP_THRUST] = hover_fraction / math.cos(pitch)
+    vehicle.set_setpoint(sp)
+    vehicle.advance(1500)
+    state = vehicle.state
+    assert state.euler_rad[1] == pytest.approx(pitch, abs=math.radians(0.5))
+    assert state.velocity_ned_m_s[0] > 0.8  # g tan(5 deg) ~ 0.86 m/s^2 for ~1.4 s
+
+    vehicle = hovering(None)
+    sp = ctl.new_setpoint(ctl.SetpointMode.RATES)
+    sp[ctl.SP_RATES : ctl.SP_RATES + 3] = (0.0, 0.0, 0.5)
+    sp[ctl.SP_THRUST] = hover_fraction
+    vehicle.set_setpoint(sp)
+    vehicle.advance(2000)
+    assert vehicle.state.rates_frd_rad_s[2] == pytest.approx(0.5, abs=0.02)
+
+
+def test_motors_off_and_idle_modes() -> None:
+    vehicle = SimulatedVehicle(hummingbird, REFERENCE_SLUNG_LOAD)
+    vehicle.reset((0.0, 0.0, 0.0))
+    vehicle.set_setpoint(ctl.new_setpoint(ctl.SetpointMode.IDLE))
+    vehicle.advance(500)
+    idle = 0.1 * hummingbird.rotor_speed_max_rad_s
+    assert np.allclose(vehicle.state.rotor_speeds_rad_s, idle, rtol=1e-3)
+    assert vehicle.state.position_ned_m[2] == 0.0  # idle does not lift off
+    vehicle.set_setpoint(ctl.new_setpoint(ctl.SetpointMode.MOTORS_OFF))
+    vehicle.advance(500)
+    assert max(vehicle.state.rotor_speeds_rad_s) < 1.0
+
+
+def test_tilt_limit_holds_on_a_huge_step() -> None:
+    vehicle = hovering(None)
+    vehicle.set_setpoint(position_setpoint(100.0, 0.0, -1.5))
+    worst_tilt = 0.0
+    top_speed = 0.0
+    for _ in range(250):
+        vehicle.advance(20)
+        roll, pitch, _ = vehicle.state.euler_rad
+        worst_tilt = max(worst_tilt, abs(roll), abs(pitch))
+        top_speed = max(top_speed, math.hypot(*vehicle.state.velocity_ned_m_s[:2]))
+    assert worst_tilt < math.radians(45.0) + math.radians(5.0)
+    # The position loop alone would ask for 95 m/s; PX4's limit caps it (PID overshoot aside).
+    limit = ctl.ControllerGains().velocity_max_xy_m_s
+    assert 0.9 * limit < top_speed < 1.1 * limit
+    assert abs(vehicle.state.position_ned_m[2] + 1.5) < 0.5
+
+
+def test_mixer_saturates_gracefully() -> None:
+    c = ctl.pack_controller(hummingbird, ctl.ControllerGains())
+    wcmd = np.empty(4)
+    ctl._mix(c, 1000.0, np.array([1.0, -1.0, 1.0]), wcmd)
+    assert np.all(wcmd <= hummingbird.rotor_speed_max_rad_s + 1e-9)
+    assert np.all(wcmd >= hummingbird.rotor_speed_min_rad_s)
+    # Inside limits the mixer reproduces the requested wrench exactly.
+    ctl._mix(c, 6.0, np.array([0.01, -0.02, 0.003]), wcmd)
+    kt, km = hummingbird.thrust_coefficient_n_s2, hummingbird.yaw_moment_coefficient_n_m_s2
+    thrusts = kt * wcmd**2
+    positions = hummingbird.rotor_positions_frd_m()
+    assert thrusts.sum() == pytest.approx(6.0)
+    assert (-positions[:, 1] * thrusts).sum() == pytest.approx(0.01)
+    assert (positions[:, 0] * thrusts).sum() == pytest.approx(-0.02)
+    assert (hummingbird.rotor_spin_directions() * km * wcmd**2).sum() == pytest.approx(0.003)
+
+
+def test_batch_rollouts_match_the_single_vehicle_loop() -> None:
+    rollout = BatchRollout(hummingbird, REFERENCE_SLUNG_LOAD, sample_period_s=0.02)
+    t = np.arange(0.0, 3.0, 0.02)
+    positions = np.column_stack([np.minimum(t, 2.0), np.zeros_like(t), np.full_like(t, -1.5)])
+    references = np.stack([trajectory_setpoints(positions), trajectory_setpoints(positions * 0.5)])
+    log = rollout.fly(references)
+
+    vehicle = hovering()
+    for k in range(len(t)):
+        vehicle.set_setpoint(references[0, k])
+        vehicle.advance(20)
+    assert np.allclose(
+        log[0, -1, ctl.LOG_POS : ctl.LOG_POS + 3], vehicle.state.position_ned_m, atol=1e-9
+    )
+    assert not np.allclose(log[1, -1, :3], log[0, -1, :3])
+
+
+def test_gains_and_rollout_arguments_are_validated() -> None:
+    with pytest.raises(ValueError, match="velocity_p_xy"):
+        ctl.ControllerGains(velocity_p_xy=math.nan)
+    with pytest.raises(ValueError, match="tilt_max_rad"):
+        ctl.ControllerGains(tilt_max_rad=2.0)
+    with pytest.raises(ValueError, match="sample_period_s"):
+        BatchRollout(hummingbird, sample_period_s=0.0105)
