@@ -13,7 +13,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m sim_link.demo
+	mkdir -p out
+	$(BIN)/loadlift sitl --record out/demo.rrd
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -7,6 +7,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -14,6 +15,14 @@ def _bench(args: argparse.Namespace) -> int:
         from sim_link.bench import bench_plant
 
         result = bench_plant(steps=args.steps, batch=args.batch)
+    elif args.target == "link":
+        from groundstation.bench_link import bench_link
+
+        try:
+            result = bench_link(args.vehicles, args.duration_s, args.rate_hz)
+        except (RuntimeError, ValueError) as error:
+            print(f"loadlift bench link: error: {error}", file=sys.stderr)
+            return 1
     else:  # argparse restricts the choices
         raise AssertionError(args.target)
     if args.json:
@@ -30,6 +39,64 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo(json_output=args.json, speed=args.speed)
 
 
+def _run(args: argparse.Namespace) -> int:
+    from groundstation.link import GroundZenohSettings
+    from groundstation.mission import MissionError, load_mission
+    from groundstation.station import StationConfig, main
+    from vehicle.interface import Keys
+
+    try:
+        mission = load_mission(args.mission, args.vehicles)
+    except MissionError as error:
+        print(f"groundstation: mission error: {error}", file=sys.stderr)
+        return 2
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        print(f"groundstation: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
+        return 2
+    zenoh = GroundZenohSettings(
+        config_file=args.zenoh_config,
+        listen=tuple(args.zenoh_listen) if args.zenoh_listen else ("tcp/127.0.0.1:7447",),
+        connect=tuple(args.zenoh_connect or ()),
+    )
+    summary = main(
+        StationConfig(
+            mission=mission,
+            zenoh=zenoh,
+            keys=Keys(args.prefix, args.fleet),
+            record_path=args.record,
+            viewer=args.viewer,
+            json_output=args.json,
+            discovery_timeout_s=args.discovery_timeout_s,
+        )
+    )
+    return 0 if summary.get("ok") else 1
+
+
+def _sitl(args: argparse.Namespace) -> int:
+    from groundstation.launcher import SitlConfig, run_sitl
+
+    return run_sitl(
+        SitlConfig(
+            mission=args.mission,
+            vehicles=args.vehicles,
+            record_path=args.record,
+            viewer=args.viewer,
+            speed=args.speed,
+            json_output=args.json,
+            logs_dir=args.logs,
+            timeout_s=args.timeout_s,
+        )
+    )
+
+
+def _missions(args: argparse.Namespace) -> int:
+    from groundstation.mission import resolve_mission_path, shipped_missions
+
+    for name in shipped_missions():
+        print(f"{name:12s} {resolve_mission_path(name)}")
+    return 0
+
+
 def _sim(args: argparse.Namespace) -> int:
     from sim_link.__main__ import cli
 
@@ -44,10 +111,19 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     bench = commands.add_parser("bench", help="measure speed (JSON with --json)")
-    bench.add_argument("target", choices=["plant"], help="what to measure")
+    bench.add_argument(
+        "target",
+        choices=["plant", "link"],
+        help="plant: plant speed; link: sim_link + vehicle processes + Zenoh",
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--steps", type=int, default=120_000, help="plant steps per timing")
     bench.add_argument("--batch", type=int, default=256, help="rollouts in the batched timing")
+    bench.add_argument("--vehicles", type=int, default=4, help="link: vehicle processes")
+    bench.add_argument("--duration-s", type=float, default=20.0, help="link: measured time")
+    bench.add_argument(
+        "--rate-hz", type=float, default=50.0, help="link: setpoint and telemetry rate"
+    )
     bench.set_defaults(handler=_bench)
 
     demo = commands.add_parser(
@@ -62,6 +138,82 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
     demo.add_argument("--speed", type=float, default=1.0, help="sim speed factor")
     demo.set_defaults(handler=_demo)
+
+    viewer_help = (
+        "live Rerun view: spawn the native viewer, serve the web viewer (prints its URL), or none"
+    )
+
+    run = commands.add_parser(
+        "run",
+        help="fly a mission with vehicles that are already running",
+        description=(
+            "Run MISSION (a TOML file, or the name of a shipped mission) against vehicle "
+            "processes that are already up: real PX4 with `python -m vehicle`, PX4 SITL, or "
+            "sim_link. Listens for them on Zenoh."
+        ),
+    )
+    run.add_argument("mission", help="mission file or shipped mission name (see `missions`)")
+    run.add_argument(
+        "--vehicles",
+        type=int,
+        default=None,
+        help="fly with vehicle ids 1..N instead of the mission's list",
+    )
+    run.add_argument(
+        "--record", type=Path, default=None, metavar="PATH.rrd", help="write a Rerun recording"
+    )
+    run.add_argument(
+        "--viewer", choices=["spawn", "serve", "none"], default="none", help=viewer_help
+    )
+    run.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
+    run.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5")
+    run.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="default tcp/127.0.0.1:7447 (where vehicles connect)",
+    )
+    run.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    run.add_argument("--prefix", default="loadlift")
+    run.add_argument("--fleet", default="default")
+    run.add_argument("--discovery-timeout-s", type=float, default=90.0)
+    run.set_defaults(handler=_run)
+
+    sitl = commands.add_parser(
+        "sitl",
+        help="run sim_link, N vehicle processes and the ground station, fly a mission",
+        description=(
+            "Start `python -m sim_link`, N `python -m vehicle` processes and the ground "
+            "station as separate processes, run the mission (default: the reference "
+            "maneuver), print a summary and shut everything down, also on Ctrl-C or when a "
+            "child dies."
+        ),
+    )
+    sitl.add_argument("--vehicles", type=int, default=None, help="number of vehicles")
+    sitl.add_argument("--mission", default="default", help="mission file or shipped mission name")
+    sitl.add_argument("--record", type=Path, default=None, metavar="PATH.rrd")
+    sitl.add_argument(
+        "--viewer", choices=["spawn", "serve", "none"], default="none", help=viewer_help
+    )
+    sitl.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="plant speed factor (vehicles and ground station run on wall time)",
+    )
+    sitl.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
+    sitl.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        help="folder for the children's logs (default: a temp folder)",
+    )
+    sitl.add_argument("--timeout-s", type=float, default=600.0)
+    sitl.set_defaults(handler=_sitl)
+
+    missions = commands.add_parser("missions", help="list the shipped missions")
+    missions.set_defaults(handler=_missions)
 
     sim = commands.add_parser(
         "sim", help="run the plant (same as python -m sim_link)", add_help=False

@@ -17,6 +17,7 @@ import os
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -56,7 +57,8 @@ LOAD_FIELDS = (
     "cable_length_m",
     "mass_kg",
 )
-"""DEBUG_FLOAT_ARRAY data[0:13] of the load message, in this order (NED, seed's load angles)."""
+"""DEBUG_FLOAT_ARRAY data[0:13] of the load message, in this order (NED, seed's load angles).
+time_usec: Unix time of the sample, as a motion-capture system stamps it."""
 
 FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 to force (PX4, MAVSDK kill)
 
@@ -74,6 +76,7 @@ ATT_ATTITUDE_IGNORE = 128
 
 # PX4's onboard-link ("onboard" mode) rates for the offboard link, Hz; the GCS link is slower.
 ONBOARD_RATES_HZ: dict[str, float] = {
+    "LOAD": 50.0,  # first: the position of the same tick then carries its stamp
     "HEARTBEAT": 1.0,
     "SYS_STATUS": 5.0,
     "EXTENDED_SYS_STATE": 5.0,
@@ -86,9 +89,9 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "HOME_POSITION": 0.5,
     "BATTERY_STATUS": 1.0,
     "SYSTEM_TIME": 1.0,
-    "LOAD": 50.0,
 }
 GCS_RATES_HZ: dict[str, float] = {
+    "LOAD": 10.0,  # first: the position of the same tick then carries its stamp
     "HEARTBEAT": 1.0,
     "SYS_STATUS": 1.0,
     "EXTENDED_SYS_STATE": 1.0,
@@ -100,7 +103,6 @@ GCS_RATES_HZ: dict[str, float] = {
     "HOME_POSITION": 0.5,
     "BATTERY_STATUS": 0.5,
     "SYSTEM_TIME": 1.0,
-    "LOAD": 10.0,
 }
 MESSAGE_IDS: dict[str, int] = {
     "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -239,7 +241,8 @@ class VehicleEndpoint:
                 dict(GCS_RATES_HZ),
             ),
         ]
-        self._statustext_sent = 0
+        # Wall-clock arrival of every accepted offboard setpoint, for the link benchmark.
+        self.setpoint_arrivals_s: deque[float] = deque(maxlen=200_000)
         self._battery_used_mah = 0.0
         self._last_energy_t = 0.0
         self._last_warning_s: dict[str, float] = {}
@@ -277,9 +280,20 @@ class VehicleEndpoint:
             link.parser = mavlink.MAVLink(None)
             link.parser.robust_parsing = True
             return
+        if link.parser.buf_len() > 0:
+            # A frame never spans UDP datagrams: drop an incomplete tail (a truncated frame or
+            # noise) so it cannot swallow the start of the next, valid datagram.
+            link.stats.bad_packets += 1
+            link.parser = mavlink.MAVLink(None)
+            link.parser.robust_parsing = True
         for message in messages:
             if isinstance(message, mavlink.MAVLink_bad_data):
                 link.stats.bad_packets += 1
+                continue
+            if isinstance(message, mavlink.MAVLink_unknown):
+                # pymavlink cannot check the CRC of an unknown message id, so this may be
+                # noise: count it, but never let it redirect the link.
+                link.stats.unknown_messages += 1
                 continue
             link.stats.received += 1
             # Learn where the partner is (PX4 replies to whoever talks to it on a link).
@@ -301,7 +315,7 @@ class VehicleEndpoint:
         kind = message.get_type()
         if kind == "HEARTBEAT":
             return
-        if not self._for_us(message):
+        if not self._for_us(message) and kind not in ("COMMAND_LONG", "COMMAND_INT"):
             return
         if kind == "COMMAND_LONG":
             self._command(
@@ -384,7 +398,10 @@ class VehicleEndpoint:
         self, link: Link, message: mavlink.MAVLink_message, t_s: float, params: list[float]
     ) -> None:
         command = int(message.command)
-        if message.target_component not in (0, AUTOPILOT_COMPONENT_ID):
+        if message.target_system not in (0, self.system_id):
+            # PX4 answers commands for other systems with FAILED rather than staying silent.
+            outcome = CommandOutcome(Result.FAILED, f"system {message.target_system} unknown")
+        elif message.target_component not in (0, AUTOPILOT_COMPONENT_ID):
             outcome = CommandOutcome(Result.FAILED, f"component {message.target_component} unknown")
         else:
             outcome = self._run_command(link, command, params, t_s)
@@ -535,7 +552,7 @@ class VehicleEndpoint:
             vector[6:9] = R @ np.nan_to_num(vector[6:9]) if used_acc else vector[6:9]
             vector[0:3] = np.nan
         sp[ctl.SP_POS : ctl.SP_POS + 9] = vector
-        self.autopilot.offboard_setpoint(sp, t_s)
+        self._accept_setpoint(sp, t_s)
 
     def _attitude_target(self, link: Link, m: mavlink.MAVLink_message, t_s: float) -> None:
         mask = int(m.type_mask)
@@ -585,7 +602,25 @@ class VehicleEndpoint:
                 return self._reject_setpoint(link, t_s, f"quaternion norm {norm:.3f} is not 1")
             sp[ctl.SP_QUAT : ctl.SP_QUAT + 4] = q / norm
         sp[ctl.SP_THRUST] = m.thrust
+        self._accept_setpoint(sp, t_s)
+
+    def _accept_setpoint(self, sp: np.ndarray, t_s: float) -> None:
+        self.setpoint_arrivals_s.append(self._wall_clock())
         self.autopilot.offboard_setpoint(sp, t_s)
+
+    def setpoint_timing(self) -> dict[str, float | int]:
+        """Intervals between accepted offboard setpoints (wall clock)."""
+        arrivals = np.array(self.setpoint_arrivals_s)
+        if arrivals.size < 2:
+            return {"setpoints": int(arrivals.size)}
+        intervals_ms = np.diff(arrivals) * 1000.0
+        return {
+            "setpoints": int(arrivals.size),
+            "setpoint_period_ms_p50": round(float(np.percentile(intervals_ms, 50)), 3),
+            "setpoint_period_ms_p99": round(float(np.percentile(intervals_ms, 99)), 3),
+            "setpoint_period_ms_max": round(float(intervals_ms.max()), 3),
+            "setpoint_gaps_over_500ms": int(np.sum(intervals_ms > 500.0)),
+        }
 
     def _reject_setpoint(self, link: Link, t_s: float, reason: str) -> None:
         link.stats.rejected_setpoints += 1
@@ -917,7 +952,7 @@ class VehicleEndpoint:
             ]
             data += [0.0] * (58 - len(data))
             return mavlink.MAVLink_debug_float_array_message(
-                time_usec=usec,
+                time_usec=int(self._wall_clock() * 1e6),
                 name=LOAD_ARRAY_NAME,
                 array_id=LOAD_ARRAY_ID,
                 data=[float(v) for v in data],

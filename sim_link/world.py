@@ -189,6 +189,7 @@ class World:
                     "id": endpoint.system_id,
                     "links": links,
                     "counters": dict(endpoint.autopilot.counters),
+                    "setpoint_timing": endpoint.setpoint_timing(),
                 }
             )
         return {"t_s": round(self.t_s, 3), "overruns": self.overruns, "vehicles": vehicles}

@@ -105,7 +105,9 @@ class AutopilotParams:
     MPC_LAND_SPEED: float = 0.7  # m/s descent in land
     COM_DISARM_LAND: float = 2.0  # s on the ground after landing before auto-disarm
     COM_DISARM_PRFLT: float = 10.0  # s armed on the ground without taking off before disarm
-    OFFBOARD_MIN_RATE_HZ: float = 2.0  # setpoint stream needed to enter offboard
+    # Setpoint stream [Hz] needed to enter offboard. Not a PX4 parameter (PX4 checks the age
+    # against COM_OF_LOSS_T); the name fits MAVLink's 16-character param_id.
+    COM_OF_MIN_RATE: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -167,10 +169,10 @@ class Px4Autopilot:
         return CommandOutcome(Result.ACCEPTED)
 
     def offboard_stream_ok(self, t_s: float) -> bool:
-        """Offboard is available while setpoints arrive faster than OFFBOARD_MIN_RATE_HZ (2 Hz):
+        """Offboard is available while setpoints arrive faster than COM_OF_MIN_RATE (2 Hz):
         the newest one is younger than one period. (PX4 checks age < COM_OF_LOSS_T; MAVSDK sends
         DO_SET_MODE in the same millisecond as its first setpoint, so no count is required.)"""
-        period = 1.0 / max(self.param("OFFBOARD_MIN_RATE_HZ"), 1e-3)
+        period = 1.0 / max(self.param("COM_OF_MIN_RATE"), 1e-3)
         return bool(self._offboard_times) and t_s - self._offboard_times[-1] < period
 
     @property

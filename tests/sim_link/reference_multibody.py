@@ -42,14 +42,14 @@ PointMass = tuple[float, tuple[float, float, float]]
 
 _E_Z = np.array([0.0, 0.0, 1.0])
 
-# Reference state layout.
-_P = slice(0, 3)  # body-origin position, NED
-_NU1 = slice(3, 6)  # body-origin velocity, body FRD
-_Q = slice(6, 10)  # quaternion (w, x, y, z), body FRD to NED
-_NU2 = slice(10, 13)  # body rates, FRD
-_PL = slice(13, 16)  # load position, NED
-_VL = slice(16, 19)  # load velocity, NED
-_ROTORS = slice(19, 23)  # rotor speeds (only with rotor commands)
+# Reference state layout (``derivative`` works on this vector).
+P = slice(0, 3)  # body-origin position, NED [m]
+NU1 = slice(3, 6)  # body-origin velocity, body FRD [m/s]
+Q = slice(6, 10)  # quaternion (w, x, y, z), body FRD to NED
+NU2 = slice(10, 13)  # body rates, FRD [rad/s]
+PL = slice(13, 16)  # load position, NED [m]
+VL = slice(16, 19)  # load velocity, NED [m/s]
+ROTORS = slice(19, 23)  # rotor speeds [rad/s] (only when driven by rotor commands)
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,17 @@ def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
     ``q`` may be (4,) or (N, 4); it is normalized first. Returns (3, 3) or (N, 3, 3).
     """
     q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+        d = w * w - x * x - y * y - z * z
+        return np.array(
+            [
+                [d + 2.0 * x * x, 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+                [2.0 * (x * y + w * z), d + 2.0 * y * y, 2.0 * (y * z - w * x)],
+                [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), d + 2.0 * z * z],
+            ]
+        )
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     d = w * w - x * x - y * y - z * z
@@ -154,7 +165,9 @@ def load_angles_from_body_vector(rho_body: np.ndarray) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
-class _Model:
+class ReferenceModel:
+    """Everything ``derivative`` needs, in the reference's own terms."""
+
     mass: float
     first_moment: np.ndarray  # m * r_G, body
     cog: np.ndarray
@@ -174,17 +187,24 @@ class _Model:
     w_max: float
     alpha: float
     beta: float
+    mass_matrix: np.ndarray  # the seed's M (eq. 2.11) about the origin, 6x6
+    skew_hook: np.ndarray  # S(h)
 
 
-def _build_model(
+def build_model(
     params: QuadrotorParams,
     load: SlungLoad | None,
-    cog_offset_m: Sequence[float],
-    fixed_point_masses: Sequence[PointMass],
-    gravity: float,
-    baumgarte_alpha: float,
-    baumgarte_beta: float,
-) -> _Model:
+    cog_offset_m: Sequence[float] = (0.0, 0.0, 0.0),
+    *,
+    fixed_point_masses: Sequence[PointMass] = (),
+    gravity_m_s2: float = GRAVITY_M_S2,
+    baumgarte_alpha: float = 5.0,
+    baumgarte_beta: float = 5.0,
+) -> ReferenceModel:
+    """The vehicle (inertia about its origin, CoG at ``cog_offset_m``), rigid point masses, and an
+    optional slung load."""
+    if load is not None and not isinstance(load, SlungLoad):
+        raise ValueError("the reference models only slung loads (fixed loads: point masses)")
     mass = params.mass_kg
     first_moment = mass * np.asarray(cog_offset_m, dtype=float)
     inertia_o = np.diag(np.asarray(params.inertia_kg_m2, dtype=float))
@@ -194,17 +214,24 @@ def _build_model(
         first_moment = first_moment + point_mass * r
         # Point mass inertia about the origin: m * (|r|^2 I - r r^T) = -m S(r) S(r).
         inertia_o = inertia_o - point_mass * skew(r) @ skew(r)
-    return _Model(
+    # Seed eq. 2.11: M = [[m I, -m S(r_G)], [m S(r_G), I_o]].
+    mass_matrix = np.zeros((6, 6))
+    mass_matrix[:3, :3] = mass * np.eye(3)
+    mass_matrix[:3, 3:] = -skew(first_moment)
+    mass_matrix[3:, :3] = skew(first_moment)
+    mass_matrix[3:, 3:] = inertia_o
+    hook = np.zeros(3) if load is None else np.asarray(load.suspension_point_frd_m, float)
+    return ReferenceModel(
         mass=mass,
         first_moment=first_moment,
         cog=first_moment / mass,
         inertia_o=inertia_o,
         damping_lin=np.asarray(params.linear_damping_n_s_m, dtype=float),
         damping_ang=np.asarray(params.angular_damping_n_m_s, dtype=float),
-        gravity=gravity,
+        gravity=gravity_m_s2,
         load_mass=0.0 if load is None else load.mass_kg,
         cable=0.0 if load is None else load.cable_length_m,
-        hook=np.zeros(3) if load is None else np.asarray(load.suspension_point_frd_m, float),
+        hook=hook,
         rotor_positions=params.rotor_positions_frd_m(),
         rotor_dirs=params.rotor_spin_directions(),
         kt=params.thrust_coefficient_n_s2,
@@ -214,42 +241,42 @@ def _build_model(
         w_max=params.rotor_speed_max_rad_s,
         alpha=baumgarte_alpha,
         beta=baumgarte_beta,
+        mass_matrix=mass_matrix,
+        skew_hook=skew(hook),
     )
 
 
-def _rotor_wrench(model: _Model, speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _rotor_wrench(model: ReferenceModel, speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Total force and torque about the origin (body frame) of the four rotors."""
-    w = np.clip(speeds, model.w_min, model.w_max)
-    force = np.zeros(3)
-    torque = np.zeros(3)
-    for i in range(4):
-        f_i = -model.kt * w[i] ** 2 * _E_Z  # along body -z
-        force += f_i
-        torque += cross(model.rotor_positions[i], f_i)
-        torque += model.rotor_dirs[i] * model.km * w[i] ** 2 * _E_Z
-    return force, torque
+    w2 = np.clip(speeds, model.w_min, model.w_max) ** 2
+    thrusts = model.kt * w2  # each along body -z at its hub
+    r = model.rotor_positions
+    # sum_i r_i x (0, 0, -f_i) = (-sum r_y f, sum r_x f, 0), plus the reaction yaw moments.
+    torque = np.array([-(r[:, 1] @ thrusts), r[:, 0] @ thrusts, model.km * (model.rotor_dirs @ w2)])
+    return np.array([0.0, 0.0, -thrusts.sum()]), torque
 
 
-def _rhs(
+def derivative(
     t: float,
     y: np.ndarray,
-    model: _Model,
+    model: ReferenceModel,
     wrench: WrenchFn | None,
     rotor_commands: RotorCommandFn | None,
 ) -> np.ndarray:
+    """dy/dt of the reference state (layout above); exactly one of the two inputs is given."""
     dy = np.zeros_like(y)
-    q = y[_Q]
+    q = y[Q]
     R = rotation_from_quaternion(q)
-    nu1 = y[_NU1]
-    nu2 = y[_NU2]
+    nu1 = y[NU1]
+    nu2 = y[NU2]
     m = model.mass
     mrg = model.first_moment
     inertia_o = model.inertia_o
 
     if rotor_commands is not None:
-        speeds = y[_ROTORS]
+        speeds = y[ROTORS]
         cmd = np.clip(np.asarray(rotor_commands(t), dtype=float), model.w_min, model.w_max)
-        dy[_ROTORS] = (cmd - speeds) / model.tau_motor
+        dy[ROTORS] = (cmd - speeds) / model.tau_motor
         force, torque = _rotor_wrench(model, speeds)
     else:
         assert wrench is not None
@@ -266,28 +293,23 @@ def _rhs(
     rhs_f = force - m * cross(nu2, nu1) - cross(nu2, cross(nu2, mrg))
     rhs_t = torque - cross(nu2, inertia_o @ nu2) - cross(mrg, cross(nu2, nu1))
 
-    # Seed eq. 2.11 mass matrix about the origin.
-    m_rb = np.zeros((6, 6))
-    m_rb[:3, :3] = m * np.eye(3)
-    m_rb[:3, 3:] = -skew(mrg)
-    m_rb[3:, :3] = skew(mrg)
-    m_rb[3:, 3:] = inertia_o
+    m_rb = model.mass_matrix
 
-    dy[_P] = R @ nu1
-    dy[_Q] = quaternion_rate(q, nu2)
+    dy[P] = R @ nu1
+    dy[Q] = quaternion_rate(q, nu2)
 
     if model.load_mass <= 0.0:
         acc = np.linalg.solve(m_rb, np.concatenate([rhs_f, rhs_t]))
-        dy[_NU1] = acc[:3]
-        dy[_NU2] = acc[3:]
+        dy[NU1] = acc[:3]
+        dy[NU2] = acc[3:]
         return dy
 
     # Cable constraint. d = p_L - p_H; force lambda*d on the vehicle at H, -lambda*d on the load.
     hook = model.hook
-    p_h = y[_P] + R @ hook
+    p_h = y[P] + R @ hook
     v_h = R @ (nu1 + cross(nu2, hook))
-    d = y[_PL] - p_h
-    d_dot = y[_VL] - v_h
+    d = y[PL] - p_h
+    d_dot = y[VL] - v_h
     d_b = R.T @ d
     c_pos = 0.5 * (d @ d - model.cable**2)
     c_vel = d @ d_dot
@@ -308,25 +330,23 @@ def _rhs(
     # d . (a_L - a_H) + |d_dot|^2 + 2 alpha C' + beta^2 C = 0, with
     # d . a_H = d_b . (nu1_dot - S(h) nu2_dot) + d_b . a_h_bias_body.
     a[9, :3] = -d_b
-    a[9, 3:6] = d_b @ skew(hook)
+    a[9, 3:6] = d_b @ model.skew_hook
     a[9, 6:9] = d
     b[9] = (
-        -(d_dot @ d_dot)
-        + d_b @ a_h_bias_body
-        - 2.0 * model.alpha * c_vel
-        - model.beta**2 * c_pos
+        -(d_dot @ d_dot) + d_b @ a_h_bias_body - 2.0 * model.alpha * c_vel - model.beta**2 * c_pos
     )
     z = np.linalg.solve(a, b)
-    dy[_NU1] = z[:3]
-    dy[_NU2] = z[3:6]
-    dy[_PL] = y[_VL]
-    dy[_VL] = z[6:9]
+    dy[NU1] = z[:3]
+    dy[NU2] = z[3:6]
+    dy[PL] = y[VL]
+    dy[VL] = z[6:9]
     return dy
 
 
 def initial_vector(
-    model: _Model, initial: InitialConditions, with_rotors: bool
+    model: ReferenceModel, initial: InitialConditions, with_rotors: bool
 ) -> np.ndarray:
+    """The reference state for initial conditions given in the plant's terms."""
     y = np.zeros(23 if with_rotors else 19)
     q = np.asarray(initial.quaternion_wxyz, dtype=float)
     q = q / np.linalg.norm(q)
@@ -334,27 +354,33 @@ def initial_vector(
     p = np.asarray(initial.position_ned_m, dtype=float)
     v = np.asarray(initial.velocity_ned_m_s, dtype=float)
     omega = np.asarray(initial.rates_frd_rad_s, dtype=float)
-    y[_P] = p
-    y[_NU1] = R.T @ v
-    y[_Q] = q
-    y[_NU2] = omega
+    y[P] = p
+    y[NU1] = R.T @ v
+    y[Q] = q
+    y[NU2] = omega
     if model.load_mass > 0.0:
         phi, theta = initial.load_angles_rad
         dphi, dtheta = initial.load_rates_rad_s
         rho = model.hook + model.cable * cable_direction_frd(phi, theta)
         # Exact derivative of the cable direction by the complex step.
         h = 1e-30
-        rho_dot = model.cable * np.imag(cable_direction_frd(phi + 1j * h * dphi, theta + 1j * h * dtheta)) / h
-        y[_PL] = p + R @ rho
-        y[_VL] = v + R @ (cross(omega, rho) + rho_dot)
+        rho_dot = (
+            model.cable
+            * np.imag(cable_direction_frd(phi + 1j * h * dphi, theta + 1j * h * dtheta))
+            / h
+        )
+        y[PL] = p + R @ rho
+        y[VL] = v + R @ (cross(omega, rho) + rho_dot)
     if with_rotors:
-        y[_ROTORS] = np.asarray(initial.rotor_speeds_rad_s, dtype=float)
+        y[ROTORS] = np.asarray(initial.rotor_speeds_rad_s, dtype=float)
     return y
 
 
-def _energy(model: _Model, ys: np.ndarray, rotations: np.ndarray) -> np.ndarray:
-    """Kinetic plus gravitational energy for each row of ``ys`` (NED: height is -z)."""
-    nu1, nu2 = ys[:, _NU1], ys[:, _NU2]
+def energy(model: ReferenceModel, ys: np.ndarray) -> np.ndarray:
+    """Kinetic plus gravitational energy [J] for each row of ``ys`` (NED: height is -z)."""
+    ys = np.atleast_2d(ys)
+    rotations = rotation_from_quaternion(ys[:, Q])
+    nu1, nu2 = ys[:, NU1], ys[:, NU2]
     m = model.mass
     # 1/2 nu^T M nu with the seed's M about the origin.
     nu2_x_mrg = np.cross(nu2, model.first_moment)
@@ -364,13 +390,13 @@ def _energy(model: _Model, ys: np.ndarray, rotations: np.ndarray) -> np.ndarray:
         + np.einsum("ni,ij,nj->n", nu2, model.inertia_o, nu2)
     )
     z_g = ys[:, 2] + rotations[:, 2, :] @ model.cog
-    energy = kinetic - m * model.gravity * z_g
+    total = kinetic - m * model.gravity * z_g
     if model.load_mass > 0.0:
-        v_l = ys[:, _VL]
-        energy = energy + model.load_mass * (
-            0.5 * np.einsum("ni,ni->n", v_l, v_l) - model.gravity * ys[:, _PL][:, 2]
+        v_l = ys[:, VL]
+        total = total + model.load_mass * (
+            0.5 * np.einsum("ni,ni->n", v_l, v_l) - model.gravity * ys[:, PL][:, 2]
         )
-    return energy
+    return total
 
 
 def simulate(
@@ -396,23 +422,21 @@ def simulate(
     """
     if (wrench is None) == (rotor_commands is None):
         raise ValueError("give exactly one of wrench and rotor_commands")
-    if load is not None and not isinstance(load, SlungLoad):
-        raise ValueError("the reference models only slung loads (fixed loads: point masses)")
     initial = initial or InitialConditions()
-    model = _build_model(
+    model = build_model(
         params,
         load,
         cog_offset_m,
-        fixed_point_masses,
-        gravity_m_s2,
-        baumgarte_alpha,
-        baumgarte_beta,
+        fixed_point_masses=fixed_point_masses,
+        gravity_m_s2=gravity_m_s2,
+        baumgarte_alpha=baumgarte_alpha,
+        baumgarte_beta=baumgarte_beta,
     )
     with_rotors = rotor_commands is not None
     y0 = initial_vector(model, initial, with_rotors)
     t_eval = np.asarray(t_eval_s, dtype=float)
     solution = solve_ivp(
-        _rhs,
+        derivative,
         (float(t_eval[0]), float(t_eval[-1])),
         y0,
         method="DOP853",
@@ -424,15 +448,15 @@ def simulate(
     if not solution.success:
         raise RuntimeError(f"reference integration failed: {solution.message}")
     ys = solution.y.T
-    quats = ys[:, _Q] / np.linalg.norm(ys[:, _Q], axis=1, keepdims=True)
+    quats = ys[:, Q] / np.linalg.norm(ys[:, Q], axis=1, keepdims=True)
     rotations = rotation_from_quaternion(quats)
-    velocities = np.einsum("nij,nj->ni", rotations, ys[:, _NU1])
+    velocities = np.einsum("nij,nj->ni", rotations, ys[:, NU1])
     load_pos = load_vel = angles = length_error = None
     if model.load_mass > 0.0:
-        load_pos = ys[:, _PL].copy()
-        load_vel = ys[:, _VL].copy()
+        load_pos = ys[:, PL].copy()
+        load_vel = ys[:, VL].copy()
         # Load relative to the suspension point, body frame: R^T (p_L - p) - h.
-        rho_body = np.einsum("nji,nj->ni", rotations, load_pos - ys[:, _P]) - model.hook
+        rho_body = np.einsum("nji,nj->ni", rotations, load_pos - ys[:, P]) - model.hook
         length = np.linalg.norm(rho_body, axis=1)
         angles = np.column_stack(
             [
@@ -443,15 +467,15 @@ def simulate(
         length_error = length - model.cable
     return ReferenceTrajectory(
         t_s=solution.t,
-        position_ned_m=ys[:, _P].copy(),
+        position_ned_m=ys[:, P].copy(),
         velocity_ned_m_s=velocities,
         quaternion_wxyz=quats,
-        rates_frd_rad_s=ys[:, _NU2].copy(),
+        rates_frd_rad_s=ys[:, NU2].copy(),
         load_position_ned_m=load_pos,
         load_velocity_ned_m_s=load_vel,
         load_angles_rad=angles,
         cable_length_error_m=length_error,
-        rotor_speeds_rad_s=ys[:, _ROTORS].copy() if with_rotors else None,
-        energy_j=_energy(model, ys, rotations),
+        rotor_speeds_rad_s=ys[:, ROTORS].copy() if with_rotors else None,
+        energy_j=energy(model, ys),
         n_function_evaluations=int(solution.nfev),
     )

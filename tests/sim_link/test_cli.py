@@ -42,13 +42,13 @@ def test_sim_link_runs_headless_for_a_duration_and_exits_cleanly(tmp_path) -> No
         "--speed",
         "5",
         "--offboard-port-base",
-        "24540",
+        "19540",
         "--local-port-base",
-        "24580",
+        "19580",
         "--gcs-local-port-base",
-        "28570",
+        "19570",
         "--gcs-port",
-        "24550",
+        "19550",
     )
     assert result.returncode == 0, result.stderr
     assert "stopped at t=0.50" in result.stderr
@@ -61,13 +61,13 @@ def test_sim_link_stops_on_sigint() -> None:
             "-m",
             "sim_link",
             "--offboard-port-base",
-            "24640",
+            "19640",
             "--local-port-base",
-            "24680",
+            "19680",
             "--gcs-local-port-base",
-            "28670",
+            "19670",
             "--gcs-port",
-            "24650",
+            "19650",
         ],
         cwd=ROOT,
         stderr=subprocess.PIPE,
@@ -90,10 +90,11 @@ def test_a_busy_port_gives_an_actionable_error() -> None:
     import socket
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
-        blocker.bind(("0.0.0.0", 24780))
-        result = run("-m", "sim_link", "--local-port-base", "24780", "--duration-s", "0.1")
+        blocker.bind(("0.0.0.0", 0))
+        port = blocker.getsockname()[1]
+        result = run("-m", "sim_link", "--local-port-base", str(port), "--duration-s", "0.1")
     assert result.returncode == 1
-    assert "cannot bind UDP 0.0.0.0:24780" in result.stderr
+    assert f"cannot bind UDP 0.0.0.0:{port}" in result.stderr
     assert "another sim_link or PX4 SITL" in result.stderr
 
 

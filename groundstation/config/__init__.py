@@ -1,0 +1,1 @@
+"""Shipped configuration: example missions (``missions/*.toml``)."""

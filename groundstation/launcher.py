@@ -1,0 +1,274 @@
+"""``loadlift sitl``: the whole system on one machine, each part its own OS process.
+
+Starts ``python -m sim_link``, N ``python -m vehicle`` and ``python -m groundstation run``,
+waits for the mission, prints the summary, and shuts everything down — also on Ctrl-C, on a
+failure, or when a child dies. The mission file is validated before anything starts. The
+children's logs go to ``<logs>/<name>.log``; their tails are shown when something fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from groundstation.mission import Mission, MissionError, load_mission
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    mission: str = "default"
+    vehicles: int | None = None
+    record_path: Path | None = None
+    viewer: str = "none"
+    speed: float = 1.0
+    json_output: bool = False
+    logs_dir: Path | None = None
+    timeout_s: float = 600.0
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen[str]
+    log_path: Path | None
+    log_file: IO[str] | None
+
+    def tail(self, lines: int = 12) -> str:
+        if self.log_path is None or not self.log_path.exists():
+            return ""
+        text = self.log_path.read_text(errors="replace").splitlines()
+        return "\n".join(f"    {line}" for line in text[-lines:])
+
+    def stop(self, timeout_s: float = 15.0) -> None:
+        if self.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.popen.send_signal(signal.SIGINT)
+            try:
+                self.popen.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.popen.pid, signal.SIGKILL)
+                self.popen.wait()
+        # Anything the child left in its process group goes too.
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.popen.pid, signal.SIGKILL)
+        if self.log_file is not None:
+            self.log_file.close()
+
+
+def _free_udp_block(count: int) -> int:
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(20000, 32000 - count)
+        sockets: list[socket.socket] = []
+        try:
+            for port in range(base, base + count):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sockets.append(sock)
+                sock.bind(("0.0.0.0", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for sock in sockets:
+                sock.close()
+    raise RuntimeError("no free block of UDP ports in 20000-32000")
+
+
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _spawn(name: str, args: list[str], logs: Path | None, stdout: int | None = None) -> Child:
+    log_path = logs / f"{name.replace(' ', '_')}.log" if logs else None
+    log_file = log_path.open("w") if log_path else None
+    popen = subprocess.Popen(
+        [sys.executable, *args],
+        cwd=REPO_ROOT,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        stdin=subprocess.DEVNULL,
+        stdout=stdout if stdout is not None else (log_file or subprocess.DEVNULL),
+        stderr=log_file if log_file is not None and stdout is None else None,
+        text=True,
+        start_new_session=True,
+    )
+    return Child(name, popen, log_path, log_file)
+
+
+def _vehicle_limit_args(mission: Mission) -> list[str]:
+    limits = mission.limits
+    return [
+        "--max-speed-m-s",
+        str(limits.max_speed_m_s),
+        "--max-acceleration-m-s2",
+        str(limits.max_acceleration_m_s2),
+        "--max-tilt-deg",
+        str(math.degrees(limits.max_tilt_rad)),
+        "--min-altitude-m",
+        str(limits.min_altitude_m),
+        "--max-altitude-m",
+        str(limits.max_altitude_m),
+        # "=" form: the value starts with "-", which argparse would take for an option.
+        f"--geofence-m={limits.north_min_m},{limits.north_max_m},"
+        f"{limits.east_min_m},{limits.east_max_m}",
+    ]
+
+
+def run_sitl(config: SitlConfig) -> int:
+    """The launcher; returns the process exit code."""
+    try:
+        mission = load_mission(config.mission, config.vehicles)
+    except MissionError as error:
+        print(f"loadlift sitl: mission error: {error}", file=sys.stderr)
+        return 2
+    if not (math.isfinite(config.speed) and 0.05 <= config.speed <= 50.0):
+        print(f"loadlift sitl: --speed must be in [0.05, 50], got {config.speed}", file=sys.stderr)
+        return 2
+    if config.speed != 1.0:
+        print(
+            "loadlift sitl: note: --speed scales the plant only; the vehicle and ground "
+            "processes run on wall time, so trajectories are flown faster or slower relative "
+            "to the plant",
+            file=sys.stderr,
+        )
+    vehicles = len(mission.vehicles)
+    logs = config.logs_dir or Path(tempfile.mkdtemp(prefix="loadlift-sitl-"))
+    logs.mkdir(parents=True, exist_ok=True)
+    base = _free_udp_block(3 * vehicles + 1)
+    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    children: list[Child] = []
+    summary: dict[str, Any] = {"ok": False, "mission": mission.name}
+    interrupted = False
+
+    def on_signal(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        children.append(
+            _spawn(
+                "sim_link",
+                [
+                    "-m",
+                    "sim_link",
+                    "--vehicles",
+                    str(vehicles),
+                    "--speed",
+                    str(config.speed),
+                    "--load",
+                    mission.plant.load,
+                    "--load-mass-kg",
+                    str(mission.plant.load_mass_kg),
+                    "--cable-length-m",
+                    str(mission.plant.cable_length_m),
+                    "--offboard-port-base",
+                    str(base),
+                    "--local-port-base",
+                    str(base + vehicles),
+                    "--gcs-local-port-base",
+                    str(base + 2 * vehicles),
+                    "--gcs-port",
+                    str(base + 3 * vehicles),
+                ],
+                logs,
+            )
+        )
+        for index, spec in enumerate(mission.vehicles):
+            children.append(
+                _spawn(
+                    f"vehicle {spec.id}",
+                    [
+                        "-m",
+                        "vehicle",
+                        "--id",
+                        str(spec.id),
+                        "--autopilot",
+                        f"udpin://0.0.0.0:{base + index}",
+                        "--zenoh-connect",
+                        endpoint,
+                        *_vehicle_limit_args(mission),
+                    ],
+                    logs,
+                )
+            )
+        station_args = [
+            "-m",
+            "groundstation",
+            "run",
+            mission.source,
+            "--zenoh-listen",
+            endpoint,
+            "--json",
+            "--viewer",
+            config.viewer,
+        ]
+        if config.vehicles is not None:
+            station_args += ["--vehicles", str(config.vehicles)]
+        if config.record_path is not None:
+            station_args += ["--record", str(config.record_path)]
+        station = _spawn("groundstation", station_args, logs, stdout=subprocess.PIPE)
+        children.append(station)
+        deadline = time.monotonic() + config.timeout_s
+        while station.popen.poll() is None:
+            for child in children[:-1]:
+                if child.popen.poll() is not None:
+                    raise RuntimeError(
+                        f"{child.name} exited with code {child.popen.returncode} "
+                        f"during the mission:\n{child.tail()}"
+                    )
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"mission did not finish within {config.timeout_s:.0f} s")
+            time.sleep(0.1)
+        assert station.popen.stdout is not None
+        output = station.popen.stdout.read().strip().splitlines()
+        try:
+            summary = json.loads(output[-1]) if output else {}
+        except json.JSONDecodeError:
+            summary = {}
+        if not summary:
+            summary = {
+                "ok": False,
+                "mission": mission.name,
+                "error": f"ground station exited with code {station.popen.returncode} "
+                "without a summary",
+            }
+    except KeyboardInterrupt:
+        interrupted = True
+        summary = {"ok": False, "mission": mission.name, "error": "interrupted"}
+    except RuntimeError as error:
+        summary = {"ok": False, "mission": mission.name, "error": str(error)}
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        for child in reversed(children):  # ground station first, the plant last
+            child.stop()
+    summary["logs"] = str(logs)
+    if config.json_output:
+        print(json.dumps(summary))
+    else:
+        print(f"mission {summary.get('mission')}: {'ok' if summary.get('ok') else 'FAILED'}")
+        if "error" in summary:
+            print(f"  error: {summary['error']}")
+        for vehicle in summary.get("vehicles", []):
+            print("  " + "  ".join(f"{k}={v}" for k, v in vehicle.items()))
+        if "recording" in summary:
+            print(f"  recording: {summary['recording']}  (view: rerun {summary['recording']})")
+        print(f"  logs: {logs}")
+    if interrupted:
+        return 130
+    return 0 if summary.get("ok") else 1

@@ -1,0 +1,281 @@
+"""Mission files (TOML): vehicles and their loads, waypoints, obstacles, the trajectory method,
+limits. Validation is strict — an unknown key is an error too — and every error names the
+file, the field and the rule, before any process starts.
+
+Shipped missions live in ``groundstation/config/missions``; ``load_mission("default")`` finds
+them by name.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from vehicle.interface import Limits
+
+TRAJECTORY_METHODS = ("cubic",)
+LOAD_KINDS = ("none", "fixed", "slung")
+
+
+class MissionError(ValueError):
+    """``<file>: <field>: <rule>``."""
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    load: str = "slung"
+    load_mass_kg: float = 0.1
+    cable_length_m: float = 0.6
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    method: str
+    altitude_m: float
+    segment_duration_s: float
+    hold_s: float
+    waypoints_ned_m: tuple[tuple[float, float, float], ...]
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    id: int
+    offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    min_ned_m: tuple[float, float, float]
+    max_ned_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    description: str
+    source: str
+    plant: PlantSpec
+    trajectory: TrajectorySpec
+    vehicles: tuple[VehicleSpec, ...]
+    limits: Limits
+    obstacles: tuple[Obstacle, ...] = field(default=())
+
+    @property
+    def move_duration_s(self) -> float:
+        return self.trajectory.segment_duration_s * len(self.trajectory.waypoints_ned_m)
+
+
+def shipped_missions() -> list[str]:
+    folder = resources.files("groundstation.config") / "missions"
+    return sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def resolve_mission_path(name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise MissionError(f"{path}: no such mission file")
+        return path
+    shipped = resources.files("groundstation.config") / "missions" / f"{name_or_path}.toml"
+    if not shipped.is_file():
+        known = ", ".join(shipped_missions())
+        raise MissionError(f"{name_or_path}: not a file and not a shipped mission ({known})")
+    return Path(str(shipped))
+
+
+def load_mission(name_or_path: str, vehicles: int | None = None) -> Mission:
+    """Read and validate a mission; ``vehicles`` overrides the vehicle list with ids 1..N
+    spaced as sim_link spawns them (2 m east apart)."""
+    path = resolve_mission_path(name_or_path)
+    source = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise MissionError(f"{source}: not valid TOML ({error})") from None
+    except OSError as error:
+        raise MissionError(f"{source}: cannot read ({error.strerror})") from None
+    return parse_mission(data, source, vehicles)
+
+
+def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None) -> Mission:
+    reader = _Reader(source)
+    reader.keys(
+        data,
+        "",
+        {
+            "name",
+            "description",
+            "plant",
+            "trajectory",
+            "vehicles",
+            "limits",
+            "obstacles",
+            "consensus",
+        },
+    )
+    name = reader.string(data, "name")
+    description = str(data.get("description", ""))
+
+    plant_table = reader.table(data, "plant", required=False)
+    reader.keys(plant_table, "plant", {"load", "load_mass_kg", "cable_length_m"})
+    load = plant_table.get("load", "slung")
+    if load not in LOAD_KINDS:
+        raise MissionError(
+            f"{source}: plant.load: must be one of {', '.join(LOAD_KINDS)}, got {load!r}"
+        )
+    plant = PlantSpec(
+        load=load,
+        load_mass_kg=reader.number(plant_table, "plant.load_mass_kg", 0.1, low=1e-3, high=5.0),
+        cable_length_m=reader.number(plant_table, "plant.cable_length_m", 0.6, low=0.05, high=5.0),
+    )
+
+    t = reader.table(data, "trajectory")
+    reader.keys(
+        t, "trajectory", {"method", "altitude_m", "segment_duration_s", "hold_s", "waypoints_ned_m"}
+    )
+    method = t.get("method", "cubic")
+    if method not in TRAJECTORY_METHODS:
+        raise MissionError(
+            f"{source}: trajectory.method: must be one of "
+            f"{', '.join(TRAJECTORY_METHODS)}, got {method!r}"
+        )
+    waypoints = t.get("waypoints_ned_m")
+    if not isinstance(waypoints, list) or not waypoints:
+        raise MissionError(
+            f"{source}: trajectory.waypoints_ned_m: must be a non-empty list of "
+            "[north, east, down] offsets in metres"
+        )
+    points = tuple(
+        reader.vector(w, f"trajectory.waypoints_ned_m[{i}]") for i, w in enumerate(waypoints)
+    )
+    trajectory = TrajectorySpec(
+        method=method,
+        altitude_m=reader.number(t, "trajectory.altitude_m", 1.5, low=0.3, high=100.0),
+        segment_duration_s=reader.number(
+            t, "trajectory.segment_duration_s", 4.0, low=0.2, high=600.0
+        ),
+        hold_s=reader.number(t, "trajectory.hold_s", 5.0, low=0.0, high=600.0),
+        waypoints_ned_m=points,
+    )
+
+    if vehicles is not None:
+        if not 1 <= vehicles <= 16:
+            raise MissionError(f"{source}: vehicles: must be 1..16, got {vehicles}")
+        vehicle_specs = tuple(VehicleSpec(i) for i in range(1, vehicles + 1))
+    else:
+        raw_vehicles = data.get("vehicles", [{"id": 1}])
+        if not isinstance(raw_vehicles, list) or not raw_vehicles:
+            raise MissionError(f"{source}: vehicles: must be a non-empty array of tables")
+        specs = []
+        for i, v in enumerate(raw_vehicles):
+            where = f"vehicles[{i}]"
+            if not isinstance(v, dict):
+                raise MissionError(f"{source}: {where}: must be a table")
+            reader.keys(v, where, {"id", "offset_ned_m"})
+            vehicle_id = v.get("id")
+            if (
+                not isinstance(vehicle_id, int)
+                or isinstance(vehicle_id, bool)
+                or not (1 <= vehicle_id <= 255)
+            ):
+                raise MissionError(f"{source}: {where}.id: must be an integer in 1..255")
+            offset = reader.vector(v.get("offset_ned_m", [0.0, 0.0, 0.0]), f"{where}.offset_ned_m")
+            specs.append(VehicleSpec(vehicle_id, offset))
+        ids = [s.id for s in specs]
+        if len(set(ids)) != len(ids):
+            raise MissionError(f"{source}: vehicles: ids must be unique, got {ids}")
+        vehicle_specs = tuple(specs)
+
+    limits_table = reader.table(data, "limits", required=False)
+    allowed = set(Limits.__dataclass_fields__)
+    reader.keys(limits_table, "limits", allowed)
+    try:
+        limits = Limits(
+            **{k: reader.number(limits_table, f"limits.{k}", 0.0) for k in limits_table}
+        )
+    except ValueError as error:
+        raise MissionError(f"{source}: {error}") from None
+
+    obstacles = []
+    for i, o in enumerate(data.get("obstacles", [])):
+        where = f"obstacles[{i}]"
+        if not isinstance(o, dict):
+            raise MissionError(f"{source}: {where}: must be a table")
+        reader.keys(o, where, {"min_ned_m", "max_ned_m"})
+        low = reader.vector(o.get("min_ned_m"), f"{where}.min_ned_m")
+        high = reader.vector(o.get("max_ned_m"), f"{where}.max_ned_m")
+        if any(a >= b for a, b in zip(low, high, strict=True)):
+            raise MissionError(f"{source}: {where}: min_ned_m must be < max_ned_m on every axis")
+        obstacles.append(Obstacle(low, high))
+
+    return Mission(
+        name, description, source, plant, trajectory, vehicle_specs, limits, tuple(obstacles)
+    )
+
+
+class _Reader:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, where: str, rule: str) -> MissionError:
+        return MissionError(f"{self.source}: {where}: {rule}")
+
+    def keys(self, table: dict[str, Any], where: str, allowed: set[str]) -> None:
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            prefix = f"{where}." if where else ""
+            raise self.fail(
+                f"{prefix}{unknown[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})"
+            )
+
+    def table(self, data: dict[str, Any], name: str, required: bool = True) -> dict[str, Any]:
+        value = data.get(name)
+        if value is None:
+            if required:
+                raise self.fail(name, "missing table")
+            return {}
+        if not isinstance(value, dict):
+            raise self.fail(name, "must be a table")
+        return value
+
+    def string(self, data: dict[str, Any], name: str) -> str:
+        value = data.get(name)
+        if not isinstance(value, str) or not value:
+            raise self.fail(name, "must be a non-empty string")
+        return value
+
+    def number(
+        self,
+        data: dict[str, Any],
+        name: str,
+        default: float,
+        *,
+        low: float = -math.inf,
+        high: float = math.inf,
+    ) -> float:
+        key = name.rsplit(".", 1)[-1]
+        value = data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(name, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.fail(name, "must be finite")
+        if not low <= value <= high:
+            raise self.fail(name, f"must be in [{low}, {high}], got {value}")
+        return value
+
+    def vector(self, value: object, name: str) -> tuple[float, float, float]:
+        if not isinstance(value, list) or len(value) != 3:
+            raise self.fail(name, "must be [north, east, down] in metres")
+        out = []
+        for axis, v in zip(("north", "east", "down"), value, strict=True):
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise self.fail(f"{name}.{axis}", f"must be a finite number, got {v!r}")
+            out.append(float(v))
+        return (out[0], out[1], out[2])

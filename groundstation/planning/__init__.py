@@ -1,0 +1,1 @@
+"""Trajectory planners (pure): each returns a ``vehicle.interface`` trajectory."""

@@ -1,0 +1,183 @@
+"""Run a mission against vehicles that are already running (real PX4 with vehicle processes,
+PX4 SITL, or the launcher's sim_link), and summarize how it flew.
+
+Phases: wait for the vehicles, arm and take off, plan and upload each vehicle's trajectory,
+start them together, fly and hold, land. The summary per vehicle: residual swing (largest
+load angle in the 5 s after the move ends), tracking RMS (position vs the vehicle's own
+reference during the move), duration, failsafe events and rejected inputs.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from groundstation.fleet import Fleet, FleetError
+from groundstation.link import FleetLink, TelemetryRecord
+from groundstation.mission import Mission
+from groundstation.planning.cubic import cubic_chain
+from vehicle.interface import Trajectory, VehicleMode
+
+RESIDUAL_WINDOW_S = 5.0
+
+
+@dataclass
+class Progress:
+    """What the terminal shows while a mission runs; updated by the runner."""
+
+    phase: str = "starting"
+    started_monotonic_s: float = field(default_factory=time.monotonic)
+    vehicles: str = ""
+
+    def line(self) -> str:
+        elapsed = time.monotonic() - self.started_monotonic_s
+        return f"{self.phase:<28s} {self.vehicles:<40s} t={elapsed:6.1f} s"
+
+
+def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajectory:
+    spec = mission.trajectory
+    waypoints = [start_ned_m + np.array(w) for w in spec.waypoints_ned_m]
+    return cubic_chain(
+        start_ned_m,
+        waypoints,
+        spec.segment_duration_s,
+        spec.hold_s,
+        trajectory_id=f"{mission.name}-v{vehicle_id}"[:64],
+    )
+
+
+def summarize(
+    mission: Mission,
+    link: FleetLink,
+    vehicle_id: int,
+    start_unix_s: float,
+    first_unix_s: float,
+    landed_unix_s: float,
+) -> dict[str, Any]:
+    history = link.history(vehicle_id)
+    samples = [r.telemetry for r in history]
+    move_end = start_unix_s + mission.move_duration_s
+    window = [
+        t
+        for t in samples
+        if move_end <= t.sample_unix_s <= move_end + RESIDUAL_WINDOW_S and t.load_valid
+    ]
+    swing = max((max(abs(a) for a in t.load_angles_rad) for t in window), default=math.nan)
+    tracking = [
+        float(np.linalg.norm(np.subtract(t.position_ned_m, t.reference_position_ned_m)))
+        for t in samples
+        if start_unix_s <= t.sample_unix_s <= move_end
+        and all(math.isfinite(v) for v in t.reference_position_ned_m)
+    ]
+    status = link.status(vehicle_id)
+    counters = status.counters if status else {}
+    return {
+        "id": vehicle_id,
+        "residual_swing_deg": _round(math.degrees(swing), 3),
+        "tracking_rms_m": _round(math.sqrt(float(np.mean(np.square(tracking)))), 4)
+        if tracking
+        else None,
+        "duration_s": _round(landed_unix_s - first_unix_s, 2),
+        "failsafe_events": int(counters.get("failsafe_events", 0)),
+        "rejected_inputs": int(counters.get("rejected_inputs", 0)),
+        "clamped_setpoints": int(counters.get("clamped_setpoints", 0)),
+        "telemetry_samples": len(samples),
+    }
+
+
+def _round(value: float, digits: int) -> float | None:
+    return round(value, digits) if math.isfinite(value) else None
+
+
+def run_mission(
+    mission: Mission,
+    link: FleetLink,
+    progress: Progress | None = None,
+    *,
+    on_plan: Callable[[int, Trajectory], None] | None = None,
+    discovery_timeout_s: float = 90.0,
+) -> dict[str, Any]:
+    """Fly ``mission``; returns the summary (``ok`` False with ``error`` on a failure, after
+    trying to land every vehicle)."""
+    progress = progress or Progress()
+    ids = [v.id for v in mission.vehicles]
+    fleet = Fleet(link, ids)
+    stop_refresh = threading.Event()
+
+    def refresh() -> None:
+        while not stop_refresh.wait(0.2):
+            progress.vehicles = fleet.describe()
+
+    refresher = threading.Thread(target=refresh, daemon=True)
+    refresher.start()
+    first = time.time()
+    start = math.nan
+    summary: dict[str, Any] = {"ok": False, "mission": mission.name}
+    try:
+        progress.phase = "waiting for vehicles"
+        fleet.wait_present(discovery_timeout_s)
+        fleet.wait_mode([VehicleMode.IDLE], 30.0, "every vehicle ready on the ground (IDLE)")
+        first = time.time()
+        progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
+        fleet.take_off(mission.trajectory.altitude_m)
+        time.sleep(1.0)  # let the load settle under the hover
+        progress.phase = "planning and uploading"
+        trajectories: dict[int, Trajectory] = {}
+        for i in ids:
+            record = link.latest(i)
+            if record is None:
+                raise FleetError(f"vehicle {i}: no telemetry")
+            trajectories[i] = plan(mission, np.array(record.telemetry.position_ned_m), i)
+            if on_plan is not None:
+                on_plan(i, trajectories[i])
+        fleet.upload(trajectories)
+        start = fleet.start_together({i: t.trajectory_id for i, t in trajectories.items()})
+        progress.phase = "flying the trajectory"
+        duration = max(t.duration_s for t in trajectories.values())
+        deadline = start + duration + 0.5
+        while time.time() < deadline:
+            for i in ids:
+                if fleet.mode(i) not in (VehicleMode.TRACKING, VehicleMode.HOVER):
+                    raise FleetError(f"vehicle {i} left the trajectory: {fleet._reason(i)}")
+            time.sleep(0.05)
+            if time.time() > start + mission.move_duration_s:
+                progress.phase = "holding (residual swing)"
+        progress.phase = "landing"
+        fleet.land()
+        landed = time.time()
+        summary = {
+            "ok": True,
+            "mission": mission.name,
+            "vehicles": [summarize(mission, link, i, start, first, landed) for i in ids],
+        }
+    except FleetError as error:
+        summary = {"ok": False, "mission": mission.name, "error": str(error)}
+        progress.phase = "failed; landing"
+        try:
+            fleet.land(timeout_s=30.0)
+        except FleetError as land_error:
+            summary["land_error"] = str(land_error)
+        landed = time.time()
+        if math.isfinite(start):
+            summary["vehicles"] = [summarize(mission, link, i, start, first, landed) for i in ids]
+    finally:
+        stop_refresh.set()
+        refresher.join(timeout=1.0)
+    progress.phase = "done" if summary["ok"] else "failed"
+    return summary
+
+
+def telemetry_fanout(
+    *consumers: Callable[[TelemetryRecord], None],
+) -> Callable[[TelemetryRecord], None]:
+    def fan(record: TelemetryRecord) -> None:
+        for consume in consumers:
+            consume(record)
+
+    return fan

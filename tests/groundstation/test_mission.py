@@ -1,0 +1,109 @@
+"""Mission files: shipped ones load, bad ones fail naming the file, the field and the rule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.mission import MissionError, load_mission, shipped_missions
+from groundstation.planning.cubic import cubic_chain
+
+
+def test_shipped_missions_load() -> None:
+    assert {"default", "square"} <= set(shipped_missions())
+    mission = load_mission("default")
+    assert mission.trajectory.altitude_m == 1.5
+    assert mission.trajectory.waypoints_ned_m == ((2.0, 0.0, 0.0),)
+    assert mission.move_duration_s == 4.0
+    assert [v.id for v in load_mission("default", vehicles=3).vehicles] == [1, 2, 3]
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "rule"),
+    [
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\naltitude_m = 0.01\n",
+            "trajectory.altitude_m",
+            "must be in [0.3, 100.0]",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = []\n",
+            "trajectory.waypoints_ned_m",
+            "non-empty list",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0]]\n",
+            "trajectory.waypoints_ned_m[0]",
+            "[north, east, down]",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nmethod = 'warp'\nwaypoints_ned_m = [[1,0,0]]\n",
+            "trajectory.method",
+            "must be one of cubic",
+        ),
+        (
+            "name = 'x'\nspeed = 3\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n",
+            "speed",
+            "unknown key",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[[vehicles]]\nid = 0\n",
+            "vehicles[0].id",
+            "1..255",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[[vehicles]]\nid = 1\n"
+            "[[vehicles]]\nid = 1\n",
+            "vehicles",
+            "unique",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[plant]\nload = 'rope'\n",
+            "plant.load",
+            "none, fixed, slung",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[limits]\nmax_speed_m_s = -1\n",
+            "max_speed_m_s",
+            "> 0",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[[obstacles]]\n"
+            "min_ned_m = [0,0,0]\nmax_ned_m = [1,-1,1]\n",
+            "obstacles[0]",
+            "min_ned_m must be <",
+        ),
+        ("name = 'x'\n[trajectory\n", "", "not valid TOML"),
+    ],
+)
+def test_bad_missions_name_file_field_and_rule(
+    tmp_path: Path, text: str, field: str, rule: str
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(MissionError) as error:
+        load_mission(str(path))
+    message = str(error.value)
+    assert message.startswith(str(path))
+    assert field in message and rule in message, message
+
+
+def test_unknown_mission_lists_the_shipped_ones() -> None:
+    with pytest.raises(MissionError, match="default"):
+        load_mission("no-such-mission")
+
+
+def test_cubic_chain_is_rest_to_rest_through_every_waypoint() -> None:
+    start = np.array([0.0, 0.0, -1.5])
+    waypoints = [start + [2.0, 0, 0], start + [2.0, 2.0, 0]]
+    trajectory = cubic_chain(start, waypoints, 4.0, hold_s=5.0)
+    assert trajectory.duration_s == 13.0
+    for t, point in ((0.0, start), (4.0, waypoints[0]), (8.0, waypoints[1]), (12.0, waypoints[1])):
+        sample = trajectory.sample(t)
+        np.testing.assert_allclose(sample.position_ned_m, point, atol=1e-12)
+        np.testing.assert_allclose(sample.velocity_ned_m_s, 0.0, atol=1e-12)
+    middle = trajectory.sample(2.0)
+    np.testing.assert_allclose(middle.position_ned_m, start + [1.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(middle.velocity_ned_m_s, [0.75, 0, 0], atol=1e-12)  # 1.5 d / T

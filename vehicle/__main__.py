@@ -1,0 +1,177 @@
+"""``python -m vehicle``: one vehicle process (MAVSDK to the autopilot, Zenoh to the ground)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from vehicle.interface import Keys
+from vehicle.offboard_loop import VehicleConfig, main
+from vehicle.safety import AttitudeGains, Limits
+from vehicle.zenoh_bridge import ZenohSettings
+
+
+def _floats(count: int):  # type: ignore[no-untyped-def]
+    def parse(text: str) -> tuple[float, ...]:
+        parts = text.split(",")
+        if len(parts) != count:
+            raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers")
+        try:
+            return tuple(float(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected numbers, got {text!r}") from None
+
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m vehicle",
+        description=(
+            "One vehicle process: flies PX4 (SITL, hardware) or sim_link through MAVSDK in "
+            "offboard, takes commands and trajectories from the ground station over Zenoh, and "
+            "publishes telemetry. Only --autopilot differs between the plant and real PX4."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--id",
+        type=int,
+        required=True,
+        dest="vehicle_id",
+        help="vehicle id (1..255); Zenoh keys <prefix>/<fleet>/vehicle/<id>/...",
+    )
+    parser.add_argument(
+        "--autopilot",
+        default=None,
+        help="MAVSDK connection URL (default udpin://0.0.0.0:14539+id, i.e. PX4 "
+        "SITL instance id-1); e.g. serial:///dev/ttyACM0:921600",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE.json5",
+        help="Zenoh config (routers, TLS, access control); overrides the "
+        "--zenoh-* endpoint options",
+    )
+    parser.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to connect to (repeatable; default tcp/127.0.0.1:7447, "
+        "where the ground station listens)",
+    )
+    parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
+    parser.add_argument("--prefix", default="loadlift", help="Zenoh key prefix")
+    parser.add_argument("--fleet", default="default", help="fleet name in the keys")
+    parser.add_argument(
+        "--rate-hz", type=float, default=50.0, help="offboard setpoint rate (1-250)"
+    )
+    parser.add_argument("--telemetry-rate-hz", type=float, default=50.0)
+    parser.add_argument(
+        "--attitude-mode",
+        action="store_true",
+        help="send attitude + thrust from the vehicle's own outer loop",
+    )
+    parser.add_argument(
+        "--hover-thrust",
+        type=float,
+        default=AttitudeGains().hover_thrust,
+        help="normalized hover thrust for --attitude-mode (PX4 MPC_THR_HOVER)",
+    )
+    parser.add_argument("--max-speed-m-s", type=float, default=Limits().max_speed_m_s)
+    parser.add_argument(
+        "--max-acceleration-m-s2", type=float, default=Limits().max_acceleration_m_s2
+    )
+    parser.add_argument(
+        "--max-tilt-deg", type=float, default=round(math.degrees(Limits().max_tilt_rad), 3)
+    )
+    parser.add_argument("--min-altitude-m", type=float, default=Limits().min_altitude_m)
+    parser.add_argument("--max-altitude-m", type=float, default=Limits().max_altitude_m)
+    parser.add_argument(
+        "--geofence-m",
+        type=_floats(4),
+        default=(-20.0, 20.0, -20.0, 20.0),
+        metavar="N_MIN,N_MAX,E_MIN,E_MAX",
+        help="horizontal geofence, local NED",
+    )
+    parser.add_argument(
+        "--groundstation-timeout-s",
+        type=float,
+        default=1.0,
+        help="ground station silent this long: hold",
+    )
+    parser.add_argument(
+        "--land-delay-s",
+        type=float,
+        default=5.0,
+        help="after holding for a lost ground station, land after this long",
+    )
+    parser.add_argument(
+        "--discovery-timeout-s",
+        type=float,
+        default=60.0,
+        help="give up if no autopilot appears within this time",
+    )
+    return parser
+
+
+def config_from_args(argv: Sequence[str] | None = None) -> VehicleConfig:
+    args = build_parser().parse_args(argv)
+    north_min, north_max, east_min, east_max = args.geofence_m
+    limits = Limits(
+        max_speed_m_s=args.max_speed_m_s,
+        max_acceleration_m_s2=args.max_acceleration_m_s2,
+        max_tilt_rad=math.radians(args.max_tilt_deg),
+        min_altitude_m=args.min_altitude_m,
+        max_altitude_m=args.max_altitude_m,
+        north_min_m=north_min,
+        north_max_m=north_max,
+        east_min_m=east_min,
+        east_max_m=east_max,
+    )
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
+    zenoh = ZenohSettings(
+        config_file=args.zenoh_config,
+        connect=tuple(args.zenoh_connect) if args.zenoh_connect else ("tcp/127.0.0.1:7447",),
+        listen=tuple(args.zenoh_listen or ()),
+    )
+    url = args.autopilot or f"udpin://0.0.0.0:{14539 + args.vehicle_id}"
+    return VehicleConfig(
+        vehicle_id=args.vehicle_id,
+        autopilot_url=url,
+        zenoh=zenoh,
+        keys=Keys(args.prefix, args.fleet),
+        rate_hz=args.rate_hz,
+        telemetry_rate_hz=args.telemetry_rate_hz,
+        limits=limits,
+        attitude_mode=args.attitude_mode,
+        attitude_gains=AttitudeGains(hover_thrust=args.hover_thrust),
+        groundstation_timeout_s=args.groundstation_timeout_s,
+        groundstation_lost_land_delay_s=args.land_delay_s,
+        discovery_timeout_s=args.discovery_timeout_s,
+    )
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    try:
+        config = config_from_args(argv)
+    except ValueError as error:
+        print(f"vehicle: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        main(config)
+    except Exception as error:  # report, do not dump a traceback on the operator
+        print(f"vehicle {config.vehicle_id}: error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,754 @@
+"""The vehicle process's link to its autopilot (PX4, or ``sim_link`` behind the same MAVLink
+interface), through MAVSDK's asyncio API. This is the only module of ``vehicle`` that imports
+``mavsdk``; everything else sees ``AutopilotLink``, ``AutopilotState`` and ``AutopilotError``.
+
+Conventions at this edge (ARCHITECTURE.md): SI units and radians in, degrees only where MAVSDK
+wants them; world NED, body FRD, quaternions (w, x, y, z) rotating FRD to NED.
+
+Behaviour worth knowing (see ``notes/mavsdk_px4_contract.md``):
+
+- ``state`` is kept current by one background task per MAVSDK stream. MAVSDK streams do not
+  replay the last value, so cached getters fill ``state`` once at start-up.
+- MAVSDK keeps the ``System`` across a link loss and reports it through
+  ``is_connected_state`` (no HEARTBEAT for 3 s -> disconnected). On a loss ``offboard_active``
+  drops to False and MAVSDK's 20 Hz setpoint re-streaming is stopped; when the link comes back
+  nothing is resumed: offboard must be started again explicitly.
+- Every MAVSDK failure surfaces as ``AutopilotError`` naming the action and MAVSDK's result,
+  and every call is bounded in time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError, System
+from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+from mavsdk.asyncio.plugins.offboard import (
+    AccelerationNed,
+    Attitude,
+    OffboardAsync,
+    OffboardError,
+    PositionNedYaw,
+    VelocityNedYaw,
+)
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync, TelemetryError
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+Vector3 = tuple[float, float, float]
+_NAN3: Vector3 = (math.nan, math.nan, math.nan)
+
+# --- the load message (a motion-capture system, or sim_link's load tracker) ---------------------
+
+LOAD_MESSAGE = "DEBUG_FLOAT_ARRAY"
+LOAD_ARRAY_NAME = "LOAD"
+LOAD_COMPONENT_ID = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+LOAD_FIELDS = (
+    "phi_rad",
+    "theta_rad",
+    "phi_rate_rad_s",
+    "theta_rate_rad_s",
+    "north_m",
+    "east_m",
+    "down_m",
+    "v_north_m_s",
+    "v_east_m_s",
+    "v_down_m_s",
+    "taut",
+    "cable_length_m",
+    "mass_kg",
+)
+"""``data[0:13]`` of the load message, in this order (NED, the seed's load angles); its
+``time_usec`` is the Unix time of the sample. Must match ``sim_link.mavlink_endpoint``."""
+_LOAD_INDEX = {name: i for i, name in enumerate(LOAD_FIELDS)}
+
+LOAD_FRESH_S = 0.1
+"""A load message younger than this (s) stamps the position sample (see ``AutopilotState``)."""
+
+# Bounds on MAVSDK calls, s. MAVSDK's own: command 2.0 s (0.5 s x 4), param 3.0 s.
+COMMAND_TIMEOUT_S = 5.0
+PARAM_TIMEOUT_S = 5.0
+SETPOINT_TIMEOUT_S = 1.0
+GETTER_TIMEOUT_S = 1.0
+SHUTDOWN_STEP_TIMEOUT_S = 3.0
+
+_IN_AIR = {LandedState.IN_AIR, LandedState.TAKING_OFF, LandedState.LANDING}
+_DENIED = {"COMMAND_DENIED", "COMMAND_DENIED_LANDED_STATE_UNKNOWN", "COMMAND_DENIED_NOT_LANDED"}
+_NO_ANSWER = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
+_LINK_HINT = "check the MAVLink link (URL, port, cable) and that the autopilot is running"
+# MAVSDK stops re-streaming setpoints if the autopilot does not show OFFBOARD this long after
+# start() (its watchdog); so do we.
+_OFFBOARD_CONFIRM_S = 3.0
+
+
+@dataclass
+class LoadState:
+    """The load, from the plant's (or a motion-capture system's) load message."""
+
+    angles_rad: tuple[float, float]
+    """(phi_L, theta_L), rad: the seed's load angles in the suspension frame (section 2.3)."""
+    rates_rad_s: tuple[float, float]
+    """(dphi_L/dt, dtheta_L/dt), rad/s."""
+    position_ned_m: Vector3
+    """Load position in world NED, m (absolute, not relative to the vehicle)."""
+    velocity_ned_m_s: Vector3
+    """Load velocity in world NED, m/s."""
+    taut: bool
+    """True while the cable is taut (False: slack, or the load rests on the ground)."""
+    sample_unix_s: float
+    """Unix time at which the sample was taken (the message's ``time_usec``), s."""
+    received_monotonic_s: float
+    """``time.monotonic()`` when the message arrived here, s."""
+
+
+@dataclass
+class AutopilotState:
+    """Latest autopilot values, updated by the telemetry tasks and read by the offboard loop.
+
+    NaN means "not received yet". ``position_sample_unix_s`` is the Unix time (s) at which the
+    latest position sample was taken: the ``sample_unix_s`` of the load message if one arrived
+    less than ``LOAD_FRESH_S`` before the position did (motion capture stamps it), otherwise
+    the Unix time at which the position arrived here. ``position_received_monotonic_s`` is
+    ``time.monotonic()`` at its arrival.
+    """
+
+    connected: bool = False
+    position_ned_m: Vector3 = _NAN3
+    """Vehicle position, world NED, m."""
+    velocity_ned_m_s: Vector3 = _NAN3
+    """Vehicle velocity, world NED, m/s."""
+    quaternion_wxyz: tuple[float, float, float, float] = (math.nan,) * 4
+    """Attitude quaternion (w, x, y, z), rotating body FRD to NED."""
+    rates_frd_rad_s: Vector3 = _NAN3
+    """Body angular velocity, FRD, rad/s."""
+    armed: bool = False
+    flight_mode: int = int(FlightMode.UNKNOWN)
+    """MAVSDK ``FlightMode`` value (e.g. 7 = OFFBOARD)."""
+    flight_mode_name: str = "UNKNOWN"
+    in_air: bool = False
+    landed_state_name: str = "UNKNOWN"
+    battery_remaining: float = math.nan
+    """Remaining charge, 0..1."""
+    battery_voltage_v: float = math.nan
+    """Battery voltage, V."""
+    health_ok: bool = False
+    """Local position ok and armable."""
+    position_received_monotonic_s: float = math.nan
+    position_sample_unix_s: float = math.nan
+    load: LoadState | None = None
+    messages_received: int = 0
+    """Telemetry items received, all streams together."""
+    load_messages_rejected: int = 0
+    """Load messages dropped as malformed (missing or non-finite fields)."""
+    setpoints_rejected: int = 0
+    """Setpoints refused before reaching MAVSDK (non-finite values, thrust outside 0..1)."""
+
+
+class AutopilotError(RuntimeError):
+    """An autopilot action failed; the message says what failed and what to do."""
+
+
+def _result_name(error: BaseException) -> str:
+    result = getattr(error, "result", None)
+    name = getattr(result, "name", None)
+    return str(name) if name else type(error).__name__
+
+
+def _finite(name: str, values: Iterable[float], length: int) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {length} numbers, got {values!r}") from None
+    if len(out) != length:
+        raise ValueError(f"{name} must have {length} components, got {len(out)}")
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError(f"{name} must be finite, got {out}")
+    return out
+
+
+class AutopilotLink:
+    """MAVSDK adapter for one autopilot. Use as ``async with AutopilotLink(url) as link:``.
+
+    ``url`` is a MAVSDK connection URL, e.g. ``udpin://0.0.0.0:14540`` (PX4 SITL instance 0)
+    or ``serial:///dev/ttyACM0:921600``. ``discovery_timeout_s`` bounds the wait for the
+    autopilot's first HEARTBEAT; ``telemetry_rate_hz`` is requested for position/velocity and
+    attitude.
+    """
+
+    def __init__(
+        self, url: str, *, discovery_timeout_s: float = 30.0, telemetry_rate_hz: float = 50.0
+    ) -> None:
+        if not (isinstance(url, str) and url):
+            raise ValueError(f"url must be a MAVSDK connection URL, got {url!r}")
+        if not (math.isfinite(discovery_timeout_s) and discovery_timeout_s > 0):
+            raise ValueError(f"discovery_timeout_s must be > 0, got {discovery_timeout_s}")
+        if not (math.isfinite(telemetry_rate_hz) and 0 < telemetry_rate_hz <= 500):
+            raise ValueError(f"telemetry_rate_hz must be in (0, 500], got {telemetry_rate_hz}")
+        self.url = url
+        self.discovery_timeout_s = float(discovery_timeout_s)
+        self.telemetry_rate_hz = float(telemetry_rate_hz)
+        self.state = AutopilotState()
+        # Called on the event loop after each position sample (the vehicle publishes telemetry
+        # from it, so the telemetry is as fresh as the autopilot's stream).
+        self.on_position_sample: Callable[[], None] | None = None
+        self.on_load_sample: Callable[[], None] | None = None
+        self._sdk: Mavsdk | None = None
+        self._system: System | None = None
+        self._action: ActionAsync | None = None
+        self._offboard: OffboardAsync | None = None
+        self._telemetry: TelemetryAsync | None = None
+        self._direct: MavlinkDirectAsync | None = None
+        self._system_id = 0
+        self._tasks: list[asyncio.Task[None]] = []
+        self._aux_tasks: dict[str, asyncio.Task[None]] = {}  # at most one per purpose
+        self._connected_event = asyncio.Event()
+        self._offboard_active = False
+        self._offboard_started_monotonic_s = math.nan
+        self._offboard_confirmed = False
+        self._closing = False
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    async def __aenter__(self) -> AutopilotLink:
+        """Connect: open ``url``, wait for the autopilot, set rates, start the telemetry tasks.
+
+        Raises ``AutopilotError`` if the URL cannot be opened or no autopilot shows up within
+        ``discovery_timeout_s``.
+        """
+        self._sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            await self._connect()
+        except BaseException:
+            await self._shutdown()
+            raise
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        """Stop offboard (best effort), end the tasks, destroy MAVSDK. Bounded in time."""
+        await self._shutdown()
+
+    async def _connect(self) -> None:
+        assert self._sdk is not None
+        try:
+            await asyncio.wait_for(self._sdk.add_any_connection(self.url), COMMAND_TIMEOUT_S)
+        except (MavsdkConnectionError, TimeoutError) as error:
+            raise AutopilotError(
+                f"cannot open the autopilot link {self.url!r}: {error}. Use a MAVSDK URL such as "
+                "udpin://0.0.0.0:14540 or serial:///dev/ttyACM0:921600, and check that no other "
+                "process holds the port."
+            ) from error
+        started = time.monotonic()
+        try:
+            system = await asyncio.wait_for(
+                self._sdk.first_autopilot(timeout_s=self.discovery_timeout_s),
+                self.discovery_timeout_s + 2.0,
+            )
+        except TimeoutError:
+            system = None
+        if system is None:
+            raise AutopilotError(
+                f"no autopilot found on {self.url} within {self.discovery_timeout_s:g} s "
+                f"(waited {time.monotonic() - started:.1f} s). Check that PX4 or sim_link is "
+                "running and sends its offboard/API link to this port (PX4 SITL instance i "
+                "sends to UDP 14540+i), and the cable/baud rate for serial links."
+            )
+        self._system = system
+        self._system_id = await system.get_system_id()
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        self._telemetry = TelemetryAsync(system)
+        self._direct = MavlinkDirectAsync(system)
+        self._set_connected(True)
+        await self._read_cached_values()
+        await self._set_rates()
+        self._start_streams()
+        # Let every stream make its C subscription, then take the connection state as it is
+        # now (a subscription reports changes only).
+        await asyncio.sleep(0)
+        self._set_connected(await system.is_connected())
+        log.info("autopilot system %d connected on %s", self._system_id, self.url)
+
+    async def _shutdown(self) -> None:
+        self._closing = True
+        if self._offboard_active and self.state.connected:
+            with contextlib.suppress(AutopilotError, ValueError):
+                await asyncio.wait_for(self.stop_offboard(), SHUTDOWN_STEP_TIMEOUT_S)
+        self._offboard_active = False
+        tasks = [*self._tasks, *self._aux_tasks.values()]
+        self._tasks.clear()
+        self._aux_tasks.clear()
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            _done, pending = await asyncio.wait(tasks, timeout=SHUTDOWN_STEP_TIMEOUT_S)
+            if pending:
+                log.warning("%d autopilot tasks did not end in time", len(pending))
+        sdk, self._sdk = self._sdk, None
+        self._system = self._action = self._offboard = self._telemetry = self._direct = None
+        self._set_connected(False)
+        if sdk is not None:
+            await _destroy_bounded(sdk, SHUTDOWN_STEP_TIMEOUT_S)
+
+    # --- queries ---------------------------------------------------------------------------
+
+    @property
+    def offboard_active(self) -> bool:
+        """True from a successful ``start_offboard`` until ``stop_offboard``, a link loss, or
+        the autopilot leaving OFFBOARD (or never showing it within 3 s)."""
+        return self._offboard_active
+
+    async def wait_connected(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` (s) for the link to be up; return whether it is."""
+        if self.state.connected:
+            return True
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._connected_event.wait(), max(0.0, timeout_s))
+        return self.state.connected
+
+    async def wait_healthy(self, timeout_s: float = 30.0) -> None:
+        """Wait up to ``timeout_s`` (s) for: connected, local position ok, armable, position
+        known. Raises ``AutopilotError`` naming what is missing."""
+        self._require_open("wait_healthy", self._system)
+        deadline = time.monotonic() + timeout_s
+        while not self._healthy():
+            if time.monotonic() >= deadline:
+                s = self.state
+                raise AutopilotError(
+                    f"autopilot not healthy after {timeout_s:g} s (connected={s.connected}, "
+                    f"health_ok={s.health_ok}, position known="
+                    f"{math.isfinite(s.position_ned_m[0])}). Wait for the estimator to "
+                    "converge (GPS/vision), or check the autopilot's prearm messages."
+                )
+            await asyncio.sleep(0.05)
+
+    def _healthy(self) -> bool:
+        s = self.state
+        return s.connected and s.health_ok and math.isfinite(s.position_ned_m[0])
+
+    # --- actions -------------------------------------------------------------------------------
+
+    async def arm(self) -> None:
+        """Arm the motors. The autopilot refuses unless its prearm checks pass."""
+        action = self._require_open("arm", self._action)
+        await self._call(
+            "arm", action.arm, COMMAND_TIMEOUT_S, "check wait_healthy() and that it is landed"
+        )
+
+    async def disarm(self) -> None:
+        """Disarm. Refused in the air (use ``kill`` in an emergency)."""
+        action = self._require_open("disarm", self._action)
+        await self._call("disarm", action.disarm, COMMAND_TIMEOUT_S, "land first")
+        self._offboard_active = False
+
+    async def kill(self) -> None:
+        """Stop the motors at once, also in the air (the vehicle falls)."""
+        action = self._require_open("kill", self._action)
+        await self._call("kill", action.kill, COMMAND_TIMEOUT_S, "use the RC kill switch")
+        self._offboard_active = False
+
+    async def takeoff(self, altitude_m: float) -> None:
+        """Take off to ``altitude_m`` (m above the take-off point), then hold (PX4)."""
+        altitude = _finite("altitude_m", [altitude_m], 1)[0]
+        if not 0.0 < altitude <= 100.0:
+            raise ValueError(f"altitude_m must be in (0, 100] m, got {altitude}")
+        action = self._require_open("takeoff", self._action)
+        await self._call(
+            "set_takeoff_altitude",
+            lambda: action.set_takeoff_altitude(altitude),
+            PARAM_TIMEOUT_S,
+            "the autopilot must accept the MIS_TAKEOFF_ALT parameter",
+        )
+        await self._call("takeoff", action.takeoff, COMMAND_TIMEOUT_S, "arm first, on the ground")
+
+    async def land(self) -> None:
+        """Land where it is; PX4 disarms after touchdown."""
+        action = self._require_open("land", self._action)
+        await self._call("land", action.land, COMMAND_TIMEOUT_S, "it must be armed")
+        self._offboard_active = False
+
+    async def hold(self) -> None:
+        """Switch to Hold (PX4 AUTO_LOITER): hover in place."""
+        action = self._require_open("hold", self._action)
+        await self._call("hold", action.hold, COMMAND_TIMEOUT_S, "check its position estimate")
+        self._offboard_active = False
+
+    # --- offboard --------------------------------------------------------------------------
+
+    async def start_offboard(self, position_ned_m: Iterable[float], yaw_rad: float) -> None:
+        """Send a first setpoint (hold ``position_ned_m``, m NED, at ``yaw_rad``, rad), then
+        switch to OFFBOARD. Stream setpoints (>= 2 Hz; MAVSDK re-sends the last one at 20 Hz)
+        from here on."""
+        offboard = self._require_open("start_offboard", self._offboard)
+        self._require_connected("start_offboard")
+        stopping = self._aux_tasks.get("stop_stream")
+        if stopping is not None and not stopping.done():
+            # The clean-up after a link loss (stop + Hold) must not overtake this start.
+            await asyncio.wait([stopping], timeout=COMMAND_TIMEOUT_S)
+        await self.send_trajectory_setpoint(
+            position_ned_m, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), yaw_rad
+        )
+        await self._call(
+            "start_offboard",
+            offboard.start,
+            COMMAND_TIMEOUT_S,
+            "the autopilot needs a fresh setpoint (< 1 s) and a valid local position",
+        )
+        if not self.state.connected:  # lost while the mode switch was under way
+            self._start_aux("stop_stream", self._stop_stream)
+            raise AutopilotError(
+                "start_offboard: the link was lost during the switch; offboard stopped. "
+                "Wait for wait_connected() and check the vehicle's mode before retrying."
+            )
+        self._offboard_started_monotonic_s = time.monotonic()
+        self._offboard_confirmed = self.state.flight_mode == FlightMode.OFFBOARD
+        self._offboard_active = True
+
+    async def stop_offboard(self) -> None:
+        """Stop streaming setpoints and switch to Hold."""
+        offboard = self._require_open("stop_offboard", self._offboard)
+        self._offboard_active = False
+        await self._call(
+            "stop_offboard", offboard.stop, COMMAND_TIMEOUT_S, "command hold() or land()"
+        )
+
+    async def send_trajectory_setpoint(
+        self,
+        position_ned_m: Iterable[float],
+        velocity_ned_m_s: Iterable[float],
+        acceleration_ned_m_s2: Iterable[float],
+        yaw_rad: float,
+    ) -> None:
+        """Position (m), velocity (m/s) and acceleration (m/s^2) feed-forward in world NED,
+        and heading ``yaw_rad`` (rad). Raises ``ValueError`` for non-finite input (nothing is
+        sent) and ``AutopilotError`` if the link is down."""
+        offboard = self._require_open("send_trajectory_setpoint", self._offboard)
+        try:
+            p = _finite("position_ned_m", position_ned_m, 3)
+            v = _finite("velocity_ned_m_s", velocity_ned_m_s, 3)
+            a = _finite("acceleration_ned_m_s2", acceleration_ned_m_s2, 3)
+            yaw_deg = math.degrees(_finite("yaw_rad", [yaw_rad], 1)[0])
+        except ValueError:
+            self.state.setpoints_rejected += 1
+            raise
+        self._require_connected("send_trajectory_setpoint")
+        await self._call(
+            "send_trajectory_setpoint",
+            lambda: offboard.set_position_velocity_acceleration_ned(
+                PositionNedYaw(p[0], p[1], p[2], yaw_deg),
+                VelocityNedYaw(v[0], v[1], v[2], yaw_deg),
+                AccelerationNed(a[0], a[1], a[2]),
+            ),
+            SETPOINT_TIMEOUT_S,
+            "check the setpoint values",
+        )
+
+    async def send_attitude_setpoint(
+        self, roll_rad: float, pitch_rad: float, yaw_rad: float, thrust: float
+    ) -> None:
+        """Attitude (ZYX Euler, rad) and collective ``thrust`` (0..1, normalized)."""
+        offboard = self._require_open("send_attitude_setpoint", self._offboard)
+        try:
+            r, p, y = (
+                math.degrees(x) for x in _finite("attitude_rad", [roll_rad, pitch_rad, yaw_rad], 3)
+            )
+            t = _finite("thrust", [thrust], 1)[0]
+            if not 0.0 <= t <= 1.0:
+                raise ValueError(f"thrust must be in [0, 1], got {t}")
+        except ValueError:
+            self.state.setpoints_rejected += 1
+            raise
+        self._require_connected("send_attitude_setpoint")
+        await self._call(
+            "send_attitude_setpoint",
+            lambda: offboard.set_attitude(Attitude(r, p, y, t)),
+            SETPOINT_TIMEOUT_S,
+            "check the setpoint values",
+        )
+
+    # --- helpers ---------------------------------------------------------------------------
+
+    def _require_open(self, what: str, plugin: T | None) -> T:
+        if self._system is None or plugin is None:
+            raise AutopilotError(
+                f"{what}: the autopilot link is not open; use 'async with AutopilotLink(url)'"
+            )
+        return plugin
+
+    def _require_connected(self, what: str) -> None:
+        if not self.state.connected:
+            raise AutopilotError(
+                f"{what}: no link to the autopilot (no HEARTBEAT for 3 s); nothing sent. "
+                "Wait for wait_connected(), then start offboard again."
+            )
+
+    async def _call(
+        self, what: str, call: Callable[[], Awaitable[T]], timeout_s: float, hint: str
+    ) -> T:
+        """Run one MAVSDK call, bounded by ``timeout_s`` (s); failures become AutopilotError
+        naming ``what`` and MAVSDK's result, with ``hint`` saying what to do."""
+        try:
+            return await asyncio.wait_for(call(), timeout_s)
+        except TimeoutError:
+            raise AutopilotError(
+                f"{what} got no answer within {timeout_s:g} s; {_LINK_HINT}"
+            ) from None
+        except (ActionError, OffboardError, TelemetryError) as error:
+            name = _result_name(error)
+            if name in _DENIED:
+                raise AutopilotError(f"{what} rejected by the autopilot: {name}; {hint}") from error
+            advice = _LINK_HINT if name in _NO_ANSWER else hint
+            raise AutopilotError(f"{what} failed: {name}; {advice}") from error
+        except RuntimeError as error:  # plugin destroyed under us
+            raise AutopilotError(f"{what} failed: the link was closed ({error})") from error
+
+    def _set_connected(self, connected: bool) -> None:
+        was = self.state.connected
+        self.state.connected = connected
+        if connected:
+            self._connected_event.set()
+        else:
+            self._connected_event.clear()
+        if self._closing:
+            return
+        if was and not connected:
+            log.warning("autopilot link lost (%s)", self.url)
+            if self._offboard_active:
+                self._offboard_active = False
+                self._start_aux("stop_stream", self._stop_stream)
+        elif connected and not was and self._sdk is not None and self._tasks:
+            log.info("autopilot link back (%s); offboard stays off", self.url)
+            self._start_aux("rates", self._set_rates)
+
+    def _start_aux(self, name: str, factory: Callable[[], Awaitable[None]]) -> None:
+        current = self._aux_tasks.get(name)
+        if current is not None and not current.done():
+            return
+        self._aux_tasks[name] = asyncio.get_running_loop().create_task(
+            _bounded(factory, SHUTDOWN_STEP_TIMEOUT_S * 3, name), name=f"autopilot-{name}"
+        )
+
+    async def _stop_stream(self) -> None:
+        """Stop MAVSDK's setpoint re-streaming after a link loss (it also requests Hold)."""
+        if self._offboard is not None:
+            with contextlib.suppress(OffboardError, RuntimeError):
+                await self._offboard.stop()
+
+    async def _set_rates(self) -> None:
+        tel = self._telemetry
+        if tel is None:
+            return
+        for name, setter in (
+            ("position_velocity_ned", tel.set_rate_position_velocity_ned),
+            ("attitude_quaternion", tel.set_rate_attitude_quaternion),
+        ):
+            try:
+                await asyncio.wait_for(setter(self.telemetry_rate_hz), COMMAND_TIMEOUT_S)
+            except (TelemetryError, TimeoutError, RuntimeError) as error:
+                log.warning(
+                    "set_rate_%s(%g Hz) failed: %s; keeping the autopilot's default rate",
+                    name,
+                    self.telemetry_rate_hz,
+                    _result_name(error),
+                )
+
+    async def _read_cached_values(self) -> None:
+        """Fill ``state`` from MAVSDK's cached values (streams yield only new messages)."""
+        tel = self._telemetry
+        assert tel is not None
+        for getter, handler in (
+            (tel.armed, self._on_armed),
+            (tel.flight_mode, self._on_flight_mode),
+            (tel.landed_state, self._on_landed_state),
+            (tel.health, self._on_health),
+            (tel.battery, self._on_battery),
+        ):
+            with contextlib.suppress(TelemetryError, TimeoutError, RuntimeError, ValueError):
+                handler(await asyncio.wait_for(getter(), GETTER_TIMEOUT_S))
+
+    def _start_streams(self) -> None:
+        tel, system, direct = self._telemetry, self._system, self._direct
+        assert tel is not None and system is not None and direct is not None
+        streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
+            ("connection", system.is_connected_state, self._set_connected),
+            ("position_velocity_ned", tel.subscribe_position_velocity_ned, self._on_position),
+            ("attitude_quaternion", tel.subscribe_attitude_quaternion, self._on_quaternion),
+            (
+                "angular_velocity",
+                tel.subscribe_attitude_angular_velocity_body,
+                self._on_angular_velocity,
+            ),
+            ("armed", tel.subscribe_armed, self._on_armed),
+            ("flight_mode", tel.subscribe_flight_mode, self._on_flight_mode),
+            ("landed_state", tel.subscribe_landed_state, self._on_landed_state),
+            ("battery", tel.subscribe_battery, self._on_battery),
+            ("health", tel.subscribe_health, self._on_health),
+            ("load", lambda: direct.subscribe_message(LOAD_MESSAGE), self._on_load_message),
+        ]
+        loop = asyncio.get_running_loop()
+        for name, subscribe, handler in streams:
+            self._tasks.append(
+                loop.create_task(self._consume(name, subscribe, handler), name=f"autopilot-{name}")
+            )
+
+    async def _consume(
+        self,
+        name: str,
+        subscribe: Callable[[], AsyncIterator[Any]],
+        handler: Callable[[Any], None],
+    ) -> None:
+        stream = subscribe()
+        try:
+            async for item in stream:
+                if name != "connection":
+                    self.state.messages_received += 1
+                try:
+                    handler(item)
+                except Exception:
+                    log.exception("autopilot %s: bad update %r dropped", name, item)
+        except asyncio.CancelledError:
+            raise
+        except Exception as error:
+            log.warning("autopilot stream %s ended: %s", name, error)
+        finally:
+            with contextlib.suppress(Exception):
+                await stream.aclose()  # type: ignore[attr-defined]
+
+    # --- stream handlers (run on the event loop) -------------------------------------------
+
+    def _on_position(self, pv: Any) -> None:
+        s = self.state
+        now_mono = time.monotonic()
+        s.position_ned_m = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+        s.velocity_ned_m_s = (pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s)
+        s.position_received_monotonic_s = now_mono
+        load = s.load
+        if load is not None and now_mono - load.received_monotonic_s < LOAD_FRESH_S:
+            s.position_sample_unix_s = load.sample_unix_s
+        else:
+            s.position_sample_unix_s = time.time()
+        if self.on_position_sample is not None:
+            self.on_position_sample()
+
+    def _on_quaternion(self, q: Any) -> None:
+        self.state.quaternion_wxyz = (q.w, q.x, q.y, q.z)
+
+    def _on_angular_velocity(self, w: Any) -> None:
+        self.state.rates_frd_rad_s = (w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s)
+
+    def _on_armed(self, armed: bool) -> None:
+        self.state.armed = bool(armed)
+
+    def _on_flight_mode(self, mode: FlightMode) -> None:
+        mode = FlightMode(int(mode))
+        self.state.flight_mode = int(mode)
+        self.state.flight_mode_name = mode.name
+        if not self._offboard_active:
+            return
+        if mode == FlightMode.OFFBOARD:
+            self._offboard_confirmed = True
+        elif self._offboard_confirmed or (
+            time.monotonic() - self._offboard_started_monotonic_s > _OFFBOARD_CONFIRM_S
+        ):
+            log.warning("autopilot left OFFBOARD (now %s); offboard is no longer active", mode.name)
+            self._offboard_active = False
+
+    def _on_landed_state(self, landed: LandedState) -> None:
+        landed = LandedState(int(landed))
+        self.state.landed_state_name = landed.name
+        if landed != LandedState.UNKNOWN:
+            self.state.in_air = landed in _IN_AIR
+
+    def _on_battery(self, battery: Any) -> None:
+        remaining = float(battery.remaining_percent)
+        # MAVSDK >= 2 reports percent (0..100).
+        self.state.battery_remaining = (
+            min(1.0, max(0.0, remaining / 100.0)) if math.isfinite(remaining) else math.nan
+        )
+        self.state.battery_voltage_v = float(battery.voltage_v)
+
+    def _on_health(self, health: Any) -> None:
+        self.state.health_ok = bool(health.is_local_position_ok and health.is_armable)
+
+    def _on_load_message(self, message: Any) -> None:
+        if message.component_id != LOAD_COMPONENT_ID or message.system_id != self._system_id:
+            return
+        received = time.monotonic()
+        fields = json.loads(message.fields_json)
+        if fields.get("name") != LOAD_ARRAY_NAME:
+            return
+        data = fields.get("data")
+        time_usec = fields.get("time_usec")
+        try:
+            values = [float(data[i]) for i in range(len(LOAD_FIELDS))]  # NaN arrives as null
+            sample_unix_s = float(time_usec) / 1e6
+        except (TypeError, ValueError, IndexError):
+            values = []
+            sample_unix_s = math.nan
+        if not values or not all(math.isfinite(v) for v in [*values, sample_unix_s]):
+            self.state.load_messages_rejected += 1
+            return
+
+        def get(name: str) -> float:
+            return values[_LOAD_INDEX[name]]
+
+        self.state.load = LoadState(
+            angles_rad=(get("phi_rad"), get("theta_rad")),
+            rates_rad_s=(get("phi_rate_rad_s"), get("theta_rate_rad_s")),
+            position_ned_m=(get("north_m"), get("east_m"), get("down_m")),
+            velocity_ned_m_s=(get("v_north_m_s"), get("v_east_m_s"), get("v_down_m_s")),
+            taut=get("taut") >= 0.5,
+            sample_unix_s=sample_unix_s,
+            received_monotonic_s=received,
+        )
+        if self.on_load_sample is not None:
+            self.on_load_sample()
+
+
+async def _bounded(factory: Callable[[], Awaitable[None]], timeout_s: float, name: str) -> None:
+    try:
+        await asyncio.wait_for(factory(), timeout_s)
+    except TimeoutError:
+        log.warning("autopilot %s did not finish within %g s", name, timeout_s)
+
+
+async def _destroy_bounded(sdk: Mavsdk, timeout_s: float) -> None:
+    """``Mavsdk.destroy()`` joins MAVSDK's threads; run it on a daemon thread so a stuck
+    MAVSDK cannot hang the event loop or the interpreter's exit."""
+    done = threading.Event()
+
+    def destroy() -> None:
+        try:
+            sdk.destroy()
+        except Exception:
+            log.exception("Mavsdk.destroy() failed")
+        finally:
+            done.set()
+
+    threading.Thread(target=destroy, name="mavsdk-destroy", daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not done.is_set():
+        if time.monotonic() >= deadline:
+            log.warning("Mavsdk.destroy() did not return within %g s; leaving it", timeout_s)
+            return
+        await asyncio.sleep(0.01)
+
+
+__all__ = [
+    "LOAD_COMPONENT_ID",
+    "LOAD_FIELDS",
+    "AutopilotError",
+    "AutopilotLink",
+    "AutopilotState",
+    "LoadState",
+]

@@ -1,0 +1,783 @@
+"""The wire contract between the ground station and the vehicle processes: every Zenoh key
+expression and every message schema, versioned and validated. Both sides import this module
+and nothing else of each other.
+
+Encoding: every payload starts with ``MAGIC`` (2 bytes), the schema version (1 byte) and the
+message type (1 byte). Telemetry, sent at 50 Hz and more, is a fixed ``struct`` layout; the
+low-rate messages (status, commands, replies, trajectories) are UTF-8 JSON bodies with a
+strict schema. Decoding never trusts its input: a malformed payload raises ``MessageError``
+naming the field and the rule, and nothing half-decoded escapes.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import re
+import struct
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+MAGIC = b"LL"
+SCHEMA_VERSION = 1
+MAX_TRAJECTORY_SAMPLES = 200_000
+MAX_TRAJECTORY_SEGMENTS = 10_000
+MAX_POLYNOMIAL_DEGREE = 15
+MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
+_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+Vector3 = tuple[float, float, float]
+
+
+class MessageError(ValueError):
+    """A payload that does not follow the schema; ``field`` names what was wrong."""
+
+    def __init__(self, field_name: str, rule: str) -> None:
+        super().__init__(f"{field_name}: {rule}")
+        self.field = field_name
+        self.rule = rule
+
+
+class MessageType(enum.IntEnum):
+    TELEMETRY = 1
+    STATUS = 2
+    COMMAND = 3
+    REPLY = 4
+    HEARTBEAT = 5
+
+
+# --- key expressions ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions under one configurable prefix: ``<prefix>/<fleet>/...``."""
+
+    prefix: str = "loadlift"
+    fleet: str = "default"
+
+    def __post_init__(self) -> None:
+        for name in ("prefix", "fleet"):
+            value = getattr(self, name)
+            if not isinstance(value, str) or not _NAME.fullmatch(value):
+                raise ValueError(f"{name} must match [A-Za-z0-9_-]{{1,64}}, got {value!r}")
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.fleet}"
+
+    def vehicle(self, vehicle_id: int) -> str:
+        if not (
+            isinstance(vehicle_id, int)
+            and not isinstance(vehicle_id, bool)
+            and 1 <= vehicle_id <= 255
+        ):
+            raise ValueError(f"vehicle_id must be an integer in 1..255, got {vehicle_id!r}")
+        return f"{self.root}/vehicle/{vehicle_id}"
+
+    def telemetry(self, vehicle_id: int | str = "*") -> str:
+        return f"{self._vehicle_or_all(vehicle_id)}/telemetry"
+
+    def status(self, vehicle_id: int | str = "*") -> str:
+        return f"{self._vehicle_or_all(vehicle_id)}/status"
+
+    def command(self, vehicle_id: int | str = "*") -> str:
+        return f"{self._vehicle_or_all(vehicle_id)}/command"
+
+    def alive(self, vehicle_id: int | str = "*") -> str:
+        """Liveliness token of a vehicle process."""
+        return f"{self._vehicle_or_all(vehicle_id)}/alive"
+
+    @property
+    def groundstation_alive(self) -> str:
+        return f"{self.root}/groundstation/alive"
+
+    @property
+    def groundstation_heartbeat(self) -> str:
+        return f"{self.root}/groundstation/heartbeat"
+
+    def vehicle_id_of(self, key: str) -> int | None:
+        match = re.match(rf"^{re.escape(self.root)}/vehicle/([1-9][0-9]{{0,2}})/", str(key))
+        return int(match.group(1)) if match and int(match.group(1)) <= 255 else None
+
+    def _vehicle_or_all(self, vehicle_id: int | str) -> str:
+        if vehicle_id == "*":
+            return f"{self.root}/vehicle/*"
+        if isinstance(vehicle_id, str):
+            raise ValueError(f"vehicle_id must be an integer or '*', got {vehicle_id!r}")
+        return self.vehicle(vehicle_id)
+
+
+# --- enums shared by both sides ----------------------------------------------------------------
+
+
+class VehicleMode(enum.IntEnum):
+    """The vehicle process's own state (not the autopilot's flight mode)."""
+
+    CONNECTING = 0  # no autopilot yet
+    IDLE = 1  # on the ground, disarmed
+    ARMED = 2  # on the ground, armed
+    TAKING_OFF = 3
+    HOVER = 4  # offboard, holding a point
+    TRACKING = 5  # offboard, flying a trajectory
+    HOLD = 6  # failsafe or commanded hold in the autopilot's own hold mode
+    LANDING = 7
+    AUTOPILOT_LOST = 8
+
+
+class CommandKind(enum.Enum):
+    ARM = "arm"
+    DISARM = "disarm"
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    HOLD = "hold"
+    LOAD_TRAJECTORY = "load_trajectory"
+    START_TRAJECTORY = "start_trajectory"
+    ABORT = "abort"
+
+
+# --- limits (the vehicle enforces them; planners plan within them) ------------------------
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the vehicle process lets through to the autopilot. Geofence in the local NED frame;
+    altitude is -down."""
+
+    max_speed_m_s: float = 3.0
+    max_acceleration_m_s2: float = 5.0
+    max_tilt_rad: float = math.radians(35.0)
+    min_altitude_m: float = 0.3
+    max_altitude_m: float = 10.0
+    north_min_m: float = -20.0
+    north_max_m: float = 20.0
+    east_min_m: float = -20.0
+    east_max_m: float = 20.0
+    max_start_distance_m: float = 1.0  # a trajectory must start this close to the vehicle
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not math.isfinite(value):
+                raise ValueError(f"limit {f.name} must be finite, got {value!r}")
+        for name in (
+            "max_speed_m_s",
+            "max_acceleration_m_s2",
+            "max_tilt_rad",
+            "max_start_distance_m",
+        ):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"limit {name} must be > 0, got {getattr(self, name)}")
+        if not self.max_tilt_rad < math.pi / 2:
+            raise ValueError(f"limit max_tilt_rad must be < pi/2, got {self.max_tilt_rad}")
+        for low, high in (
+            ("north_min_m", "north_max_m"),
+            ("east_min_m", "east_max_m"),
+            ("min_altitude_m", "max_altitude_m"),
+        ):
+            if getattr(self, low) >= getattr(self, high):
+                raise ValueError(f"limit {low} must be < {high}")
+
+    def outside_geofence(self, position_ned_m: np.ndarray) -> str | None:
+        """The first bound a position breaks, as text, or None."""
+        north, east, down = (float(v) for v in position_ned_m)
+        if not (math.isfinite(north) and math.isfinite(east) and math.isfinite(down)):
+            return f"position ({north}, {east}, {down}) is not finite"
+        altitude = -down
+        checks = (
+            (north < self.north_min_m, f"north {north:.2f} m < north_min_m {self.north_min_m}"),
+            (north > self.north_max_m, f"north {north:.2f} m > north_max_m {self.north_max_m}"),
+            (east < self.east_min_m, f"east {east:.2f} m < east_min_m {self.east_min_m}"),
+            (east > self.east_max_m, f"east {east:.2f} m > east_max_m {self.east_max_m}"),
+            (
+                altitude < self.min_altitude_m,
+                f"altitude {altitude:.2f} m < min_altitude_m {self.min_altitude_m}",
+            ),
+            (
+                altitude > self.max_altitude_m,
+                f"altitude {altitude:.2f} m > max_altitude_m {self.max_altitude_m}",
+            ),
+        )
+        for broken, text in checks:
+            if broken:
+                return text
+        return None
+
+
+# --- framing -------------------------------------------------------------------------------
+
+
+def _frame(kind: MessageType, body: bytes) -> bytes:
+    return MAGIC + bytes((SCHEMA_VERSION, int(kind))) + body
+
+
+def message_type(payload: bytes) -> MessageType:
+    """Check the header and return the message type."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise MessageError("payload", "must be bytes")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("payload", f"larger than {MAX_PAYLOAD_BYTES} bytes")
+    if len(payload) < 4 or bytes(payload[:2]) != MAGIC:
+        raise MessageError("header", "missing the loadlift magic bytes")
+    if payload[2] != SCHEMA_VERSION:
+        raise MessageError(
+            "header.version", f"schema {payload[2]} unsupported (want {SCHEMA_VERSION})"
+        )
+    try:
+        return MessageType(payload[3])
+    except ValueError:
+        raise MessageError("header.type", f"unknown message type {payload[3]}") from None
+
+
+def _expect(payload: bytes, kind: MessageType) -> bytes:
+    found = message_type(payload)
+    if found != kind:
+        raise MessageError("header.type", f"expected {kind.name}, got {found.name}")
+    return bytes(payload[4:])
+
+
+def _json_body(body: bytes) -> dict[str, Any]:
+    def reject_constant(name: str) -> None:
+        raise MessageError("body", f"non-finite number {name} is not allowed")
+
+    try:
+        value = json.loads(body.decode("utf-8"), parse_constant=reject_constant)
+    except MessageError:
+        raise
+    except (ValueError, RecursionError) as error:  # JSONDecodeError, UnicodeDecodeError, ...
+        raise MessageError("body", f"not valid UTF-8 JSON ({error})") from None
+    if not isinstance(value, dict):
+        raise MessageError("body", "must be a JSON object")
+    return value
+
+
+def _finite(name: str, value: object, lo: float = -math.inf, hi: float = math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MessageError(name, "must be a number")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise MessageError(name, "must be finite") from None
+    if not math.isfinite(number):
+        raise MessageError(name, "must be finite")
+    if not lo <= number <= hi:
+        raise MessageError(name, f"must be in [{lo}, {hi}], got {number}")
+    return number
+
+
+def _string(name: str, value: object, pattern: re.Pattern[str] = _NAME) -> str:
+    if not isinstance(value, str) or not pattern.fullmatch(value):
+        raise MessageError(name, f"must be a string matching {pattern.pattern}")
+    return value
+
+
+# --- telemetry (binary) ---------------------------------------------------------------------
+
+_TELEMETRY = struct.Struct("<BIdd3d3d4d3d2d2d3d3dBBBBBff")
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One sample of a vehicle, as the ground station sees it. NED, FRD, SI.
+
+    ``sample_unix_s`` is when the autopilot (or motion capture) took the sample, in Unix time;
+    latency is arrival time minus it. ``reference_position_ned_m`` is the setpoint the vehicle
+    is flying to (NaN when none).
+    """
+
+    vehicle_id: int
+    seq: int
+    t_s: float
+    sample_unix_s: float
+    position_ned_m: Vector3
+    velocity_ned_m_s: Vector3
+    quaternion_wxyz: tuple[float, float, float, float]
+    rates_frd_rad_s: Vector3
+    load_angles_rad: tuple[float, float]
+    load_rates_rad_s: tuple[float, float]
+    load_position_ned_m: Vector3
+    reference_position_ned_m: Vector3
+    armed: bool
+    mode: VehicleMode
+    flight_mode: int  # MAVSDK FlightMode value of the autopilot
+    load_valid: bool
+    autopilot_connected: bool
+    battery_remaining: float  # 0..1, NaN when unknown
+    battery_voltage_v: float
+
+    def encode(self) -> bytes:
+        return _frame(
+            MessageType.TELEMETRY,
+            _TELEMETRY.pack(
+                self.vehicle_id,
+                self.seq & 0xFFFFFFFF,
+                self.t_s,
+                self.sample_unix_s,
+                *self.position_ned_m,
+                *self.velocity_ned_m_s,
+                *self.quaternion_wxyz,
+                *self.rates_frd_rad_s,
+                *self.load_angles_rad,
+                *self.load_rates_rad_s,
+                *self.load_position_ned_m,
+                *self.reference_position_ned_m,
+                int(self.armed),
+                int(self.mode),
+                int(self.flight_mode) & 0xFF,
+                int(self.load_valid),
+                int(self.autopilot_connected),
+                self.battery_remaining,
+                self.battery_voltage_v,
+            ),
+        )
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Telemetry:
+        body = _expect(payload, MessageType.TELEMETRY)
+        if len(body) != _TELEMETRY.size:
+            raise MessageError(
+                "telemetry", f"body must be {_TELEMETRY.size} bytes, got {len(body)}"
+            )
+        v = _TELEMETRY.unpack(body)
+        state = cls(
+            vehicle_id=v[0],
+            seq=v[1],
+            t_s=v[2],
+            sample_unix_s=v[3],
+            position_ned_m=v[4:7],
+            velocity_ned_m_s=v[7:10],
+            quaternion_wxyz=v[10:14],
+            rates_frd_rad_s=v[14:17],
+            load_angles_rad=v[17:19],
+            load_rates_rad_s=v[19:21],
+            load_position_ned_m=v[21:24],
+            reference_position_ned_m=v[24:27],
+            armed=bool(v[27]),
+            mode=_enum("telemetry.mode", VehicleMode, v[28]),
+            flight_mode=v[29],
+            load_valid=bool(v[30]),
+            autopilot_connected=bool(v[31]),
+            battery_remaining=v[32],
+            battery_voltage_v=v[33],
+        )
+        if not 1 <= state.vehicle_id <= 255:
+            raise MessageError("telemetry.vehicle_id", "must be in 1..255")
+        for name in ("t_s", "sample_unix_s"):
+            _finite(f"telemetry.{name}", getattr(state, name))
+        for name in ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "rates_frd_rad_s"):
+            for i, value in enumerate(getattr(state, name)):
+                _finite(f"telemetry.{name}[{i}]", value)
+        return state
+
+
+def _enum(name: str, kind: type[enum.IntEnum], value: int) -> Any:
+    try:
+        return kind(value)
+    except ValueError:
+        raise MessageError(name, f"unknown value {value}") from None
+
+
+# --- status, heartbeat, replies (JSON) --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Status:
+    """Published on every change of the vehicle's state, and once a second."""
+
+    vehicle_id: int
+    mode: VehicleMode
+    reason: str
+    failsafe: str  # "" when none; else what triggered it ("groundstation_lost", ...)
+    active_trajectory: str  # "" when none
+    loaded_trajectories: tuple[str, ...]
+    counters: dict[str, int] = field(default_factory=dict)
+    autopilot_connected: bool = False
+    autopilot_url: str = ""
+
+    def encode(self) -> bytes:
+        body = {
+            "vehicle_id": self.vehicle_id,
+            "mode": self.mode.name,
+            "reason": self.reason,
+            "failsafe": self.failsafe,
+            "active_trajectory": self.active_trajectory,
+            "loaded_trajectories": list(self.loaded_trajectories),
+            "counters": dict(self.counters),
+            "autopilot_connected": self.autopilot_connected,
+            "autopilot_url": self.autopilot_url,
+        }
+        return _frame(MessageType.STATUS, json.dumps(body).encode())
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Status:
+        body = _json_body(_expect(payload, MessageType.STATUS))
+        if "mode" in body and str(body["mode"]) not in VehicleMode.__members__:
+            modes = ", ".join(VehicleMode.__members__)
+            raise MessageError("status.mode", f"must be one of {modes}")
+        try:
+            mode = VehicleMode[str(body["mode"])]
+            counters = {str(k): int(v) for k, v in dict(body.get("counters", {})).items()}
+            vehicle_id = int(body["vehicle_id"])
+            if not 1 <= vehicle_id <= 255:
+                raise MessageError("status.vehicle_id", "must be in 1..255")
+            return cls(
+                vehicle_id=vehicle_id,
+                mode=mode,
+                reason=str(body["reason"]),
+                failsafe=str(body["failsafe"]),
+                active_trajectory=str(body["active_trajectory"]),
+                loaded_trajectories=tuple(str(t) for t in body["loaded_trajectories"]),
+                counters=counters,
+                autopilot_connected=bool(body["autopilot_connected"]),
+                autopilot_url=str(body.get("autopilot_url", "")),
+            )
+        except MessageError:
+            raise
+        except KeyError as error:
+            raise MessageError(f"status.{error.args[0]}", "missing") from None
+        except (TypeError, ValueError, OverflowError) as error:
+            raise MessageError("status", f"malformed ({error})") from None
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """The ground station's keep-alive; vehicles treat its absence as a lost ground station."""
+
+    sent_unix_s: float
+    sequence: int
+
+    def encode(self) -> bytes:
+        return _frame(MessageType.HEARTBEAT, struct.pack("<dQ", self.sent_unix_s, self.sequence))
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Heartbeat:
+        body = _expect(payload, MessageType.HEARTBEAT)
+        if len(body) != 16:
+            raise MessageError("heartbeat", "body must be 16 bytes")
+        sent, sequence = struct.unpack("<dQ", body)
+        return cls(_finite("heartbeat.sent_unix_s", sent), sequence)
+
+
+@dataclass(frozen=True)
+class CommandReply:
+    accepted: bool
+    reason: str
+    command: str
+
+    def encode(self) -> bytes:
+        body = {"accepted": self.accepted, "reason": self.reason, "command": self.command}
+        return _frame(MessageType.REPLY, json.dumps(body).encode())
+
+    @classmethod
+    def decode(cls, payload: bytes) -> CommandReply:
+        body = _json_body(_expect(payload, MessageType.REPLY))
+        if not isinstance(body.get("accepted"), bool):
+            raise MessageError("reply.accepted", "must be true or false")
+        return cls(body["accepted"], str(body.get("reason", "")), str(body.get("command", "")))
+
+
+# --- trajectories -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrajectorySample:
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+    acceleration_ned_m_s2: np.ndarray
+    yaw_rad: float
+
+
+@dataclass(frozen=True, eq=False)
+class SampledTrajectory:
+    """Samples at strictly increasing times (seconds from the trajectory's start).
+
+    Position is interpolated with cubic Hermite splines on the velocities (linear when the
+    velocities are absent); acceleration linearly. Before the start and after the end the
+    trajectory holds its first and last point at rest.
+    """
+
+    trajectory_id: str
+    t_s: np.ndarray  # (N,)
+    position_ned_m: np.ndarray  # (N, 3)
+    velocity_ned_m_s: np.ndarray | None = None  # (N, 3)
+    acceleration_ned_m_s2: np.ndarray | None = None  # (N, 3)
+    yaw_rad: np.ndarray | None = None  # (N,)
+
+    def __post_init__(self) -> None:
+        _string("trajectory.id", self.trajectory_id)
+        t = _array("trajectory.t_s", self.t_s, (None,))
+        n = t.shape[0]
+        if not 2 <= n <= MAX_TRAJECTORY_SAMPLES:
+            raise MessageError(
+                "trajectory.t_s", f"needs 2..{MAX_TRAJECTORY_SAMPLES} samples, got {n}"
+            )
+        if t[0] != 0.0:
+            raise MessageError("trajectory.t_s[0]", f"must be 0 (relative time), got {t[0]}")
+        steps = np.diff(t)
+        if np.any(steps <= 0.0):
+            bad = int(np.argmax(steps <= 0.0))
+            raise MessageError(f"trajectory.t_s[{bad + 1}]", "time must increase strictly")
+        object.__setattr__(self, "t_s", t)
+        object.__setattr__(
+            self, "position_ned_m", _array("trajectory.position_ned_m", self.position_ned_m, (n, 3))
+        )
+        for name in ("velocity_ned_m_s", "acceleration_ned_m_s2"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _array(f"trajectory.{name}", value, (n, 3)))
+        if self.yaw_rad is not None:
+            object.__setattr__(self, "yaw_rad", _array("trajectory.yaw_rad", self.yaw_rad, (n,)))
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
+
+    def sample(self, t_s: float) -> TrajectorySample:
+        t = self.t_s
+        zero = np.zeros(3)
+        if t_s <= 0.0 or t_s >= t[-1]:
+            index = 0 if t_s <= 0.0 else len(t) - 1
+            yaw = float(self.yaw_rad[index]) if self.yaw_rad is not None else 0.0
+            return TrajectorySample(self.position_ned_m[index].copy(), zero, zero.copy(), yaw)
+        k = int(np.searchsorted(t, t_s, side="right")) - 1
+        h = t[k + 1] - t[k]
+        s = (t_s - t[k]) / h
+        p0, p1 = self.position_ned_m[k], self.position_ned_m[k + 1]
+        if self.velocity_ned_m_s is not None:
+            v0, v1 = self.velocity_ned_m_s[k], self.velocity_ned_m_s[k + 1]
+            h00, h10, h01, h11 = (
+                2 * s**3 - 3 * s**2 + 1,
+                s**3 - 2 * s**2 + s,
+                -2 * s**3 + 3 * s**2,
+                s**3 - s**2,
+            )
+            position = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
+            d00, d10, d01, d11 = (
+                6 * s**2 - 6 * s,
+                3 * s**2 - 4 * s + 1,
+                -6 * s**2 + 6 * s,
+                3 * s**2 - 2 * s,
+            )
+            velocity = (d00 * p0 + d10 * h * v0 + d01 * p1 + d11 * h * v1) / h
+        else:
+            position = p0 + s * (p1 - p0)
+            velocity = (p1 - p0) / h
+        if self.acceleration_ned_m_s2 is not None:
+            a0, a1 = self.acceleration_ned_m_s2[k], self.acceleration_ned_m_s2[k + 1]
+            acceleration = a0 + s * (a1 - a0)
+        else:
+            acceleration = zero
+        yaw = 0.0
+        if self.yaw_rad is not None:
+            yaw = float(self.yaw_rad[k] + s * (self.yaw_rad[k + 1] - self.yaw_rad[k]))
+        return TrajectorySample(position, velocity, acceleration, yaw)
+
+    def to_json(self) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            "kind": "sampled",
+            "id": self.trajectory_id,
+            "t_s": self.t_s.tolist(),
+            "position_ned_m": self.position_ned_m.tolist(),
+        }
+        for name in ("velocity_ned_m_s", "acceleration_ned_m_s2", "yaw_rad"):
+            value = getattr(self, name)
+            if value is not None:
+                body[name] = value.tolist()
+        return body
+
+
+@dataclass(frozen=True, eq=False)
+class PolynomialTrajectory:
+    """Piecewise polynomials: segment i covers [breaks_s[i], breaks_s[i+1]] and axis a is
+    ``sum_k coefficients[i, a, k] * tau**k`` with tau the time since the segment's start
+    (ascending powers). Axes 0-2 are north, east, down [m]; an optional axis 3 is yaw [rad]."""
+
+    trajectory_id: str
+    breaks_s: np.ndarray  # (M + 1,)
+    coefficients: np.ndarray  # (M, 3 or 4, degree + 1)
+
+    def __post_init__(self) -> None:
+        _string("trajectory.id", self.trajectory_id)
+        breaks = _array("trajectory.breaks_s", self.breaks_s, (None,))
+        segments = breaks.shape[0] - 1
+        if not 1 <= segments <= MAX_TRAJECTORY_SEGMENTS:
+            raise MessageError(
+                "trajectory.breaks_s", f"needs 2..{MAX_TRAJECTORY_SEGMENTS + 1} breaks"
+            )
+        if breaks[0] != 0.0:
+            raise MessageError(
+                "trajectory.breaks_s[0]", f"must be 0 (relative time), got {breaks[0]}"
+            )
+        if np.any(np.diff(breaks) <= 0.0):
+            raise MessageError("trajectory.breaks_s", "breaks must increase strictly")
+        coefficients = _array("trajectory.coefficients", self.coefficients, (segments, None, None))
+        if coefficients.shape[1] not in (3, 4):
+            raise MessageError("trajectory.coefficients", "needs 3 axes (NED) or 4 (NED + yaw)")
+        if not 1 <= coefficients.shape[2] <= MAX_POLYNOMIAL_DEGREE + 1:
+            raise MessageError(
+                "trajectory.coefficients", f"degree must be 0..{MAX_POLYNOMIAL_DEGREE}"
+            )
+        object.__setattr__(self, "breaks_s", breaks)
+        object.__setattr__(self, "coefficients", coefficients)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.breaks_s[-1])
+
+    def sample(self, t_s: float) -> TrajectorySample:
+        clamped = min(max(t_s, 0.0), self.duration_s)
+        i = min(
+            int(np.searchsorted(self.breaks_s, clamped, side="right")) - 1, len(self.breaks_s) - 2
+        )
+        tau = clamped - self.breaks_s[i]
+        c = self.coefficients[i]
+        powers = np.arange(c.shape[1])
+        value = c @ tau**powers
+        velocity = (
+            c[:, 1:] @ (powers[1:] * tau ** (powers[1:] - 1)) if c.shape[1] > 1 else 0 * value
+        )
+        if c.shape[1] > 2:
+            acceleration = c[:, 2:] @ (powers[2:] * (powers[2:] - 1) * tau ** (powers[2:] - 2))
+        else:
+            acceleration = 0 * value
+        moving = 0.0 < t_s < self.duration_s
+        yaw = float(value[3]) if c.shape[0] == 4 else 0.0
+        return TrajectorySample(
+            value[:3].copy(),
+            velocity[:3].copy() if moving else np.zeros(3),
+            acceleration[:3].copy() if moving else np.zeros(3),
+            yaw,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "kind": "polynomial",
+            "id": self.trajectory_id,
+            "breaks_s": self.breaks_s.tolist(),
+            "coefficients": self.coefficients.tolist(),
+        }
+
+
+Trajectory = SampledTrajectory | PolynomialTrajectory
+
+
+def _array(name: str, value: object, shape: tuple[int | None, ...]) -> np.ndarray:
+    try:
+        raw = np.array(value)
+        if raw.dtype.kind == "O" and not all(
+            isinstance(x, int | float) and not isinstance(x, bool) for x in raw.flat
+        ):
+            raise TypeError("not numbers")
+        if raw.dtype.kind not in "iufO":  # no strings, no booleans
+            raise TypeError("not numbers")
+        array = raw.astype(float, copy=False)
+    except (TypeError, ValueError, OverflowError):
+        raise MessageError(name, "must be an array of numbers") from None
+    if array.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(array.shape, shape, strict=True)
+    ):
+        want_text = "x".join("N" if s is None else str(s) for s in shape)
+        raise MessageError(name, f"must have shape {want_text}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        index = np.unravel_index(int(np.argmax(~np.isfinite(array))), array.shape)
+        raise MessageError(f"{name}[{','.join(map(str, index))}]", "must be finite")
+    array.setflags(write=False)
+    return array
+
+
+def trajectory_from_json(body: object) -> Trajectory:
+    if not isinstance(body, dict):
+        raise MessageError("trajectory", "must be an object")
+    kind = body.get("kind")
+    identifier = body.get("id")
+    if kind == "sampled":
+        _require(body, "trajectory", ("t_s", "position_ned_m"))
+        return SampledTrajectory(
+            _string("trajectory.id", identifier),
+            body["t_s"],
+            body["position_ned_m"],
+            body.get("velocity_ned_m_s"),
+            body.get("acceleration_ned_m_s2"),
+            body.get("yaw_rad"),
+        )
+    if kind == "polynomial":
+        _require(body, "trajectory", ("breaks_s", "coefficients"))
+        return PolynomialTrajectory(
+            _string("trajectory.id", identifier), body["breaks_s"], body["coefficients"]
+        )
+    raise MessageError("trajectory.kind", "must be 'sampled' or 'polynomial'")
+
+
+def _require(body: dict[str, Any], where: str, names: tuple[str, ...]) -> None:
+    for name in names:
+        if name not in body:
+            raise MessageError(f"{where}.{name}", "missing")
+
+
+# --- commands ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Command:
+    """A request to a vehicle, answered with a ``CommandReply``.
+
+    ``altitude_m`` (TAKEOFF, above the take-off point), ``trajectory`` (LOAD_TRAJECTORY),
+    ``trajectory_id`` and ``start_unix_s`` (START_TRAJECTORY: when t = 0 of the trajectory is,
+    in Unix time, so several vehicles start together).
+    """
+
+    kind: CommandKind
+    altitude_m: float | None = None
+    trajectory: Trajectory | None = None
+    trajectory_id: str | None = None
+    start_unix_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind == CommandKind.TAKEOFF:
+            _finite("command.altitude_m", self.altitude_m, 0.1, 100.0)
+        if self.kind == CommandKind.LOAD_TRAJECTORY and self.trajectory is None:
+            raise MessageError("command.trajectory", "missing")
+        if self.kind == CommandKind.START_TRAJECTORY:
+            _string("command.trajectory_id", self.trajectory_id)
+            _finite("command.start_unix_s", self.start_unix_s, 0.0)
+
+    def encode(self) -> bytes:
+        body: dict[str, Any] = {"kind": self.kind.value}
+        if self.altitude_m is not None:
+            body["altitude_m"] = self.altitude_m
+        if self.trajectory is not None:
+            body["trajectory"] = self.trajectory.to_json()
+        if self.trajectory_id is not None:
+            body["trajectory_id"] = self.trajectory_id
+        if self.start_unix_s is not None:
+            body["start_unix_s"] = self.start_unix_s
+        return _frame(MessageType.COMMAND, json.dumps(body, allow_nan=True).encode())
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Command:
+        body = _json_body(_expect(payload, MessageType.COMMAND))
+        try:
+            kind = CommandKind(body.get("kind"))
+        except ValueError:
+            kinds = ", ".join(k.value for k in CommandKind)
+            raise MessageError("command.kind", f"must be one of {kinds}") from None
+        trajectory = None
+        if kind == CommandKind.LOAD_TRAJECTORY:
+            if "trajectory" not in body:
+                raise MessageError("command.trajectory", "missing")
+            trajectory = trajectory_from_json(body["trajectory"])
+        altitude = body.get("altitude_m")
+        start = body.get("start_unix_s")
+        trajectory_id = body.get("trajectory_id")
+        return cls(
+            kind,
+            altitude_m=None if altitude is None else _finite("command.altitude_m", altitude),
+            trajectory=trajectory,
+            trajectory_id=None
+            if trajectory_id is None
+            else _string("command.trajectory_id", trajectory_id),
+            start_unix_s=None if start is None else _finite("command.start_unix_s", start),
+        )

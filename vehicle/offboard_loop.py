@@ -1,0 +1,630 @@
+"""The vehicle process: a fixed-rate offboard loop, command handling and failsafes.
+
+Each tick takes the active reference (the trajectory, or the hold point), clamps it to the
+limits and sends one setpoint; telemetry and status stream from their own tasks. Commands
+arrive through Zenoh's queryable channel and are answered accepted or rejected with a reason;
+nothing malformed or out of limits reaches the autopilot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vehicle.autopilot import AutopilotError, AutopilotLink
+from vehicle.interface import (
+    Command,
+    CommandKind,
+    CommandReply,
+    Keys,
+    MessageError,
+    Status,
+    Telemetry,
+    Trajectory,
+    VehicleMode,
+)
+from vehicle.safety import (
+    AttitudeGains,
+    Limits,
+    Setpoint,
+    attitude_setpoint,
+    clamp_setpoint,
+    validate_trajectory,
+)
+from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
+
+MAX_STORED_TRAJECTORIES = 16
+AIRBORNE = (
+    VehicleMode.TAKING_OFF,
+    VehicleMode.HOVER,
+    VehicleMode.TRACKING,
+    VehicleMode.HOLD,
+    VehicleMode.LANDING,
+)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    vehicle_id: int
+    autopilot_url: str = "udpin://0.0.0.0:14540"
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    keys: Keys = field(default_factory=Keys)
+    rate_hz: float = 50.0
+    telemetry_rate_hz: float = 50.0
+    limits: Limits = field(default_factory=Limits)
+    attitude_mode: bool = False
+    attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
+    groundstation_timeout_s: float = 1.0
+    groundstation_lost_land_delay_s: float = 5.0
+    discovery_timeout_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.vehicle_id <= 255:
+            raise ValueError(f"vehicle_id must be 1..255, got {self.vehicle_id}")
+        if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 250.0):
+            raise ValueError(f"rate_hz must be in [1, 250], got {self.rate_hz}")
+        if not (math.isfinite(self.telemetry_rate_hz) and 1.0 <= self.telemetry_rate_hz <= 250.0):
+            raise ValueError(f"telemetry_rate_hz must be in [1, 250], got {self.telemetry_rate_hz}")
+        for name in (
+            "groundstation_timeout_s",
+            "groundstation_lost_land_delay_s",
+            "discovery_timeout_s",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0, got {value}")
+
+
+@dataclass
+class ActiveTrajectory:
+    trajectory: Trajectory
+    start_unix_s: float
+
+
+class VehicleNode:
+    """State machine of one vehicle process around an autopilot link and a Zenoh bridge."""
+
+    def __init__(self, config: VehicleConfig, autopilot: AutopilotLink, bridge: VehicleBridge):
+        self.config = config
+        self.autopilot = autopilot
+        self.bridge = bridge
+        self.mode = VehicleMode.CONNECTING
+        self.reason = "waiting for the autopilot"
+        self.failsafe = ""
+        self.trajectories: OrderedDict[str, Trajectory] = OrderedDict()
+        self.active: ActiveTrajectory | None = None
+        self.hold_point = np.full(3, np.nan)
+        self.hold_yaw = 0.0
+        self.reference = np.full(3, np.nan)
+        self.counters = {
+            "rejected_inputs": 0,
+            "clamped_setpoints": 0,
+            "failsafe_events": 0,
+            "commands_accepted": 0,
+            "setpoints_sent": 0,
+        }
+        self._failsafe_since = math.inf
+        self._offboard_lost_since = math.inf
+        self._status_dirty = True
+        self._command_lock = asyncio.Lock()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._seq = 0
+        self._start_monotonic = time.monotonic()
+
+    # --- modes -----------------------------------------------------------------------------
+
+    def _set_mode(self, mode: VehicleMode, reason: str) -> None:
+        if mode != self.mode or reason != self.reason:
+            self.mode = mode
+            self.reason = reason
+            self._status_dirty = True
+
+    def _hold_here(self) -> None:
+        state = self.autopilot.state
+        self.hold_point = np.array(state.position_ned_m, dtype=float)
+        self.hold_yaw = _yaw(state.quaternion_wxyz)
+
+    # --- the loops ------------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> None:
+        loops = [
+            asyncio.create_task(self._control_loop(stop)),
+            asyncio.create_task(self._telemetry_loop(stop)),
+            asyncio.create_task(self._status_loop(stop)),
+        ]
+        try:
+            await stop.wait()
+        finally:
+            for task in loops + list(self._tasks):
+                task.cancel()
+            await asyncio.gather(*loops, *self._tasks, return_exceptions=True)
+
+    async def _control_loop(self, stop: asyncio.Event) -> None:
+        period = 1.0 / self.config.rate_hz
+        next_tick = time.monotonic()
+        while not stop.is_set():
+            for query in self.bridge.poll_commands():
+                task = asyncio.create_task(self._answer(query))
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
+            self._supervise(time.monotonic())
+            await self._send_setpoint()
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay < -period:
+                next_tick = time.monotonic()  # overran: do not burst to catch up
+            await asyncio.sleep(max(0.0, delay))
+
+    async def _telemetry_loop(self, stop: asyncio.Event) -> None:
+        """Publish as soon as a sample is complete, at most at ``telemetry_rate_hz``, and at
+        that rate anyway when samples stop (so the ground station still sees the vehicle).
+
+        A sample is complete when a new position has arrived and, while a load stream is
+        live, the load message of the same instant too (the plant sends both in one tick, in
+        either order through MAVSDK); its stamp is then the plant's sample time.
+        """
+        period = 1.0 / self.config.telemetry_rate_hz
+        position_new = asyncio.Event()
+        load_new = asyncio.Event()
+        self.autopilot.on_position_sample = position_new.set
+        self.autopilot.on_load_sample = load_new.set
+        last = -math.inf
+        while not stop.is_set():
+            deadline = time.monotonic() + period
+            while not stop.is_set():
+                load = self.autopilot.state.load
+                load_live = load is not None and time.monotonic() - load.received_monotonic_s < 0.1
+                if position_new.is_set() and (load_new.is_set() or not load_live):
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                waiter = load_new if position_new.is_set() else position_new
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(waiter.wait(), timeout=remaining)
+            now = time.monotonic()
+            if now - last < 0.8 * period:
+                await asyncio.sleep(0.8 * period - (now - last))
+                continue
+            position_new.clear()
+            load_new.clear()
+            last = now
+            self.bridge.publish_telemetry(self.telemetry().encode())
+
+    async def _status_loop(self, stop: asyncio.Event) -> None:
+        last = 0.0
+        while not stop.is_set():
+            now = time.monotonic()
+            if self._status_dirty or now - last >= 1.0:
+                self._status_dirty = False
+                last = now
+                self.bridge.publish_status(self.status().encode())
+            await asyncio.sleep(0.02)
+
+    # --- supervision (failsafes) -------------------------------------------------------------
+
+    def _supervise(self, now: float) -> None:
+        state = self.autopilot.state
+        if not state.connected:
+            if self.mode != VehicleMode.AUTOPILOT_LOST and self.mode != VehicleMode.CONNECTING:
+                self.active = None
+                self._set_mode(VehicleMode.AUTOPILOT_LOST, "autopilot link lost; reconnecting")
+            return
+        if self.mode in (VehicleMode.CONNECTING, VehicleMode.AUTOPILOT_LOST):
+            # Back (or first contact): report what the autopilot does, never resume offboard.
+            if state.armed and state.in_air:
+                self._set_mode(
+                    VehicleMode.HOLD,
+                    f"autopilot link up; autopilot in "
+                    f"{state.flight_mode_name}; send a command to continue",
+                )
+            elif state.armed:
+                self._set_mode(VehicleMode.ARMED, "autopilot link up, armed")
+            else:
+                self._set_mode(VehicleMode.IDLE, "autopilot link up")
+            return
+
+        if self.mode == VehicleMode.TAKING_OFF:
+            target = self.hold_point[2]
+            if state.flight_mode_name == "HOLD" and abs(state.position_ned_m[2] - target) < 0.25:
+                task = asyncio.create_task(self._enter_offboard_hover())
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
+                self._set_mode(VehicleMode.HOVER, "take-off complete; entering offboard hover")
+        if (
+            self.mode in (VehicleMode.LANDING, VehicleMode.ARMED, VehicleMode.HOLD)
+            and not state.armed
+        ):
+            self.active = None
+            self.failsafe = ""
+            self._set_mode(VehicleMode.IDLE, "landed and disarmed")
+
+        # The autopilot left offboard on its own (its failsafe, RC, another client).
+        offboard_modes = (VehicleMode.HOVER, VehicleMode.TRACKING)
+        if self.mode in offboard_modes and self.autopilot.offboard_active:
+            if state.flight_mode_name != "OFFBOARD":
+                self._offboard_lost_since = min(self._offboard_lost_since, now)
+                if now - self._offboard_lost_since > 1.0:
+                    self.active = None
+                    self.counters["failsafe_events"] += 1
+                    self._set_mode(
+                        VehicleMode.HOLD, f"autopilot left offboard ({state.flight_mode_name})"
+                    )
+            else:
+                self._offboard_lost_since = math.inf
+
+        # Ground station lost: hold at once, land after the delay.
+        watch = self.bridge.watch
+        silent = watch.silent_for(now)
+        lost = (not watch.alive) or silent > self.config.groundstation_timeout_s
+        if self.mode in offboard_modes and lost and not self.failsafe:
+            self.failsafe = "groundstation_lost"
+            self._failsafe_since = now
+            self.counters["failsafe_events"] += 1
+            self.active = None
+            self._hold_here()
+            self._set_mode(
+                VehicleMode.HOLD,
+                f"ground station lost (silent {silent:.1f} s); "
+                "holding, landing after "
+                f"{self.config.groundstation_lost_land_delay_s:.0f} s",
+            )
+        if (
+            self.failsafe == "groundstation_lost"
+            and self.mode == VehicleMode.HOLD
+            and now - self._failsafe_since > self.config.groundstation_lost_land_delay_s
+        ):
+            self._set_mode(VehicleMode.LANDING, "ground station lost: landing")
+            task = asyncio.create_task(self._land_quietly())
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+
+        if self.mode == VehicleMode.TRACKING and self.active is not None:
+            t = time.time() - self.active.start_unix_s
+            if t > self.active.trajectory.duration_s:
+                end = self.active.trajectory.sample(self.active.trajectory.duration_s)
+                self.hold_point = np.array(end.position_ned_m)
+                self.hold_yaw = end.yaw_rad
+                finished = self.active.trajectory.trajectory_id
+                self.active = None
+                self._set_mode(VehicleMode.HOVER, f"trajectory {finished} done; hovering")
+
+    async def _enter_offboard_hover(self) -> None:
+        self._hold_here()
+        try:
+            await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+        except AutopilotError as error:
+            self._set_mode(VehicleMode.HOLD, f"could not enter offboard: {error}")
+
+    async def _land_quietly(self) -> None:
+        try:
+            if self.autopilot.offboard_active:
+                await self.autopilot.stop_offboard()
+            await self.autopilot.land()
+        except AutopilotError as error:
+            self._set_mode(VehicleMode.HOLD, f"failsafe land failed: {error}")
+
+    # --- setpoints -----------------------------------------------------------------------------
+
+    def current_setpoint(self) -> Setpoint | None:
+        if self.mode == VehicleMode.TRACKING and self.active is not None:
+            t = time.time() - self.active.start_unix_s
+            sample = self.active.trajectory.sample(t)
+            return Setpoint(
+                sample.position_ned_m,
+                sample.velocity_ned_m_s,
+                sample.acceleration_ned_m_s2,
+                sample.yaw_rad,
+            )
+        if self.mode in (VehicleMode.HOVER, VehicleMode.HOLD) and np.all(
+            np.isfinite(self.hold_point)
+        ):
+            zero = np.zeros(3)
+            return Setpoint(self.hold_point.copy(), zero, zero.copy(), self.hold_yaw)
+        return None
+
+    async def _send_setpoint(self) -> None:
+        if not self.autopilot.offboard_active:
+            self.reference = np.full(3, np.nan)
+            return
+        setpoint = self.current_setpoint()
+        if setpoint is None:
+            return
+        try:
+            setpoint, clamped = clamp_setpoint(setpoint, self.config.limits)
+        except ValueError:
+            self.counters["rejected_inputs"] += 1
+            return
+        if clamped:
+            self.counters["clamped_setpoints"] += 1
+        self.reference = setpoint.position_ned_m
+        try:
+            if self.config.attitude_mode:
+                state = self.autopilot.state
+                roll, pitch, yaw, thrust = attitude_setpoint(
+                    setpoint,
+                    np.array(state.position_ned_m),
+                    np.array(state.velocity_ned_m_s),
+                    self.config.attitude_gains,
+                    self.config.limits,
+                )
+                await self.autopilot.send_attitude_setpoint(roll, pitch, yaw, thrust)
+            else:
+                await self.autopilot.send_trajectory_setpoint(
+                    setpoint.position_ned_m,
+                    setpoint.velocity_ned_m_s,
+                    setpoint.acceleration_ned_m_s2,
+                    setpoint.yaw_rad,
+                )
+            self.counters["setpoints_sent"] += 1
+        except AutopilotError:
+            pass  # the link supervision reports it; the loop keeps its rate
+
+    # --- commands ------------------------------------------------------------------------------
+
+    async def _answer(self, query: object) -> None:
+        payload = getattr(query, "payload", None)
+        raw = payload.to_bytes() if payload is not None else b""
+        try:
+            command = Command.decode(raw)
+        except MessageError as error:
+            self.counters["rejected_inputs"] += 1
+            self._status_dirty = True
+            reply = CommandReply(False, f"malformed command: {error}", "")
+        else:
+            async with self._command_lock:
+                reply = await self.execute(command)
+        try:
+            query.reply(query.key_expr, reply.encode())  # type: ignore[attr-defined]
+        finally:
+            query.drop()  # type: ignore[attr-defined]
+
+    async def execute(self, command: Command) -> CommandReply:
+        """Run one command; reject with a reason rather than raise."""
+        self._status_dirty = True  # the counters change either way
+        try:
+            reason = await self._execute(command)
+        except MessageError as error:
+            self.counters["rejected_inputs"] += 1
+            return CommandReply(False, str(error), command.kind.value)
+        except AutopilotError as error:
+            return CommandReply(False, f"autopilot: {error}", command.kind.value)
+        if reason:
+            self.counters["rejected_inputs"] += 1
+            return CommandReply(False, reason, command.kind.value)
+        self.counters["commands_accepted"] += 1
+        self._status_dirty = True
+        return CommandReply(True, "", command.kind.value)
+
+    async def _execute(self, command: Command) -> str:
+        """Returns '' when done, else why the command was refused."""
+        state = self.autopilot.state
+        kind = command.kind
+        if not state.connected:
+            return "autopilot not connected"
+        if kind == CommandKind.LOAD_TRAJECTORY:
+            assert command.trajectory is not None
+            validate_trajectory(command.trajectory, self.config.limits)
+            self.trajectories[command.trajectory.trajectory_id] = command.trajectory
+            self.trajectories.move_to_end(command.trajectory.trajectory_id)
+            while len(self.trajectories) > MAX_STORED_TRAJECTORIES:
+                self.trajectories.popitem(last=False)
+            return ""
+        # Any other valid command from the ground station ends a ground-station failsafe.
+        if kind == CommandKind.ARM:
+            if self.mode != VehicleMode.IDLE:
+                return f"arm needs mode IDLE, vehicle is {self.mode.name}"
+            await self.autopilot.arm()
+            self._set_mode(VehicleMode.ARMED, "armed")
+            return ""
+        if kind == CommandKind.DISARM:
+            if state.in_air:
+                return "disarm refused: in the air (land first)"
+            await self.autopilot.disarm()
+            self._set_mode(VehicleMode.IDLE, "disarmed")
+            return ""
+        if kind == CommandKind.TAKEOFF:
+            assert command.altitude_m is not None
+            if self.mode != VehicleMode.ARMED:
+                return f"takeoff needs mode ARMED, vehicle is {self.mode.name}"
+            altitude = command.altitude_m
+            limits = self.config.limits
+            if not limits.min_altitude_m <= altitude <= limits.max_altitude_m:
+                return (
+                    f"altitude_m {altitude} outside [min_altitude_m {limits.min_altitude_m}, "
+                    f"max_altitude_m {limits.max_altitude_m}]"
+                )
+            self.hold_point = np.array(state.position_ned_m, dtype=float)
+            self.hold_point[2] -= altitude
+            await self.autopilot.takeoff(altitude)
+            self._set_mode(VehicleMode.TAKING_OFF, f"taking off to {altitude:.2f} m")
+            return ""
+        if kind == CommandKind.LAND:
+            if self.mode not in AIRBORNE:
+                return f"land needs the vehicle in the air, it is {self.mode.name}"
+            self.active = None
+            self.failsafe = ""
+            if self.autopilot.offboard_active:
+                await self.autopilot.stop_offboard()
+            await self.autopilot.land()
+            self._set_mode(VehicleMode.LANDING, "landing")
+            return ""
+        if kind in (CommandKind.HOLD, CommandKind.ABORT):
+            if self.mode not in AIRBORNE:
+                return f"{kind.value} needs the vehicle in the air, it is {self.mode.name}"
+            self.active = None
+            self.failsafe = ""
+            self._hold_here()
+            if self.autopilot.offboard_active:
+                self._set_mode(VehicleMode.HOVER, f"{kind.value}: hovering in place")
+            else:
+                await self.autopilot.hold()
+                self._set_mode(VehicleMode.HOLD, f"{kind.value}: autopilot hold")
+            return ""
+        if kind == CommandKind.START_TRAJECTORY:
+            assert command.trajectory_id is not None and command.start_unix_s is not None
+            trajectory = self.trajectories.get(command.trajectory_id)
+            if trajectory is None:
+                known = ", ".join(self.trajectories) or "none"
+                return f"unknown trajectory_id {command.trajectory_id!r} (loaded: {known})"
+            if self.mode not in (VehicleMode.HOVER, VehicleMode.TRACKING, VehicleMode.HOLD):
+                return f"start_trajectory needs the vehicle hovering, it is {self.mode.name}"
+            now = time.time()
+            if not now - 1.0 <= command.start_unix_s <= now + 120.0:
+                return (
+                    f"start_unix_s is {command.start_unix_s - now:+.2f} s from now; "
+                    "must be within [-1, 120] s"
+                )
+            first = trajectory.sample(0.0).position_ned_m
+            distance = float(np.linalg.norm(first - np.array(state.position_ned_m)))
+            if distance > self.config.limits.max_start_distance_m:
+                return (
+                    f"trajectory starts {distance:.2f} m from the vehicle, more than "
+                    f"max_start_distance_m {self.config.limits.max_start_distance_m}"
+                )
+            if not self.autopilot.offboard_active:
+                self._hold_here()
+                await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+            self.failsafe = ""
+            self.active = ActiveTrajectory(trajectory, command.start_unix_s)
+            self._set_mode(VehicleMode.TRACKING, f"tracking {trajectory.trajectory_id}")
+            return ""
+        return f"unsupported command {kind.value}"
+
+    # --- messages ------------------------------------------------------------------------------
+
+    def telemetry(self) -> Telemetry:
+        state = self.autopilot.state
+        load = state.load
+        self._seq += 1
+        return Telemetry(
+            vehicle_id=self.config.vehicle_id,
+            seq=self._seq,
+            t_s=time.monotonic() - self._start_monotonic,
+            sample_unix_s=self._sample_time(),
+            position_ned_m=_finite3(state.position_ned_m),
+            velocity_ned_m_s=_finite3(state.velocity_ned_m_s),
+            quaternion_wxyz=tuple(
+                _finite_or(v, d)
+                for v, d in zip(state.quaternion_wxyz, (1.0, 0.0, 0.0, 0.0), strict=True)  # type: ignore[arg-type]
+            ),
+            rates_frd_rad_s=_finite3(state.rates_frd_rad_s),
+            load_angles_rad=load.angles_rad if load else (math.nan, math.nan),
+            load_rates_rad_s=load.rates_rad_s if load else (math.nan, math.nan),
+            load_position_ned_m=load.position_ned_m if load else (math.nan,) * 3,
+            reference_position_ned_m=(
+                float(self.reference[0]),
+                float(self.reference[1]),
+                float(self.reference[2]),
+            ),
+            armed=state.armed,
+            mode=self.mode,
+            flight_mode=int(state.flight_mode),
+            load_valid=load is not None,
+            autopilot_connected=state.connected,
+            battery_remaining=state.battery_remaining,
+            battery_voltage_v=state.battery_voltage_v,
+        )
+
+    def _sample_time(self) -> float:
+        """Unix time of the current sample: the load tracker's stamp while its stream is live
+        (the plant's own sample time), else when the position arrived."""
+        state = self.autopilot.state
+        load = state.load
+        if load is not None and time.monotonic() - load.received_monotonic_s < 0.1:
+            return load.sample_unix_s
+        return _finite_or(state.position_sample_unix_s, time.time())
+
+    def status(self) -> Status:
+        active = self.active.trajectory.trajectory_id if self.active else ""
+        return Status(
+            vehicle_id=self.config.vehicle_id,
+            mode=self.mode,
+            reason=self.reason,
+            failsafe=self.failsafe,
+            active_trajectory=active,
+            loaded_trajectories=tuple(self.trajectories),
+            counters=dict(self.counters),
+            autopilot_connected=self.autopilot.state.connected,
+            autopilot_url=self.config.autopilot_url,
+        )
+
+
+def _yaw(q: tuple[float, float, float, float]) -> float:
+    w, x, y, z = q
+    if not all(math.isfinite(v) for v in q):
+        return 0.0
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _finite_or(value: float, default: float) -> float:
+    return value if math.isfinite(value) else default
+
+
+def _finite3(values: tuple[float, float, float]) -> tuple[float, float, float]:
+    return (_finite_or(values[0], 0.0), _finite_or(values[1], 0.0), _finite_or(values[2], 0.0))
+
+
+async def run_vehicle(config: VehicleConfig, stop: asyncio.Event) -> None:
+    with VehicleBridge(config.vehicle_id, config.keys, config.zenoh) as bridge:
+        # Publish CONNECTING status before the (possibly long) autopilot discovery.
+        waiting = Status(
+            config.vehicle_id,
+            VehicleMode.CONNECTING,
+            "waiting for the autopilot",
+            "",
+            "",
+            (),
+            {},
+            False,
+            config.autopilot_url,
+        )
+        bridge.publish_status(waiting.encode())
+        link = AutopilotLink(
+            config.autopilot_url,
+            discovery_timeout_s=config.discovery_timeout_s,
+            telemetry_rate_hz=config.telemetry_rate_hz,
+        )
+        discovery = asyncio.create_task(link.__aenter__())
+        stopper = asyncio.create_task(stop.wait())
+        done, _ = await asyncio.wait({discovery, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        if discovery not in done:
+            discovery.cancel()
+            with contextlib.suppress(BaseException):
+                await discovery
+            return
+        stopper.cancel()
+        discovery.result()
+        try:
+            node = VehicleNode(config, link, bridge)
+            await node.run(stop)
+        finally:
+            await link.__aexit__(None, None, None)
+
+
+def main(config: VehicleConfig) -> None:
+    """Run one vehicle process until SIGINT/SIGTERM."""
+
+    async def runner() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        print(
+            f"vehicle {config.vehicle_id}: autopilot {config.autopilot_url}, "
+            f"keys {config.keys.vehicle(config.vehicle_id)}/*",
+            file=sys.stderr,
+            flush=True,
+        )
+        await run_vehicle(config, stop)
+        print(f"vehicle {config.vehicle_id}: stopped", file=sys.stderr, flush=True)
+
+    asyncio.run(runner())
