@@ -95,16 +95,32 @@ def _free_tcp_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _spawn(name: str, args: list[str], logs: Path | None, stdout: int | None = None) -> Child:
-    log_path = logs / f"{name.replace(' ', '_')}.log" if logs else None
-    log_file = log_path.open("w") if log_path else None
+def _spawn(name: str, args: list[str], logs: Path, *, to_terminal: bool = False) -> Child:
+    """Start a child in its own session (Ctrl-C reaches only the launcher, which stops the
+    children in order). Its output goes to ``logs/<name>.log``; a ``to_terminal`` child (the
+    ground station) keeps the terminal's stderr for its progress line and hands its stdout
+    (the JSON summary) to the launcher."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if to_terminal:
+        popen = subprocess.Popen(
+            [sys.executable, *args],
+            cwd=REPO_ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        return Child(name, popen, None, None)
+    log_path = logs / f"{name.replace(' ', '_')}.log"
+    log_file = log_path.open("w")
     popen = subprocess.Popen(
         [sys.executable, *args],
         cwd=REPO_ROOT,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        env=env,
         stdin=subprocess.DEVNULL,
-        stdout=stdout if stdout is not None else (log_file or subprocess.DEVNULL),
-        stderr=log_file if log_file is not None and stdout is None else None,
+        stdout=log_file,
+        stderr=log_file,
         text=True,
         start_new_session=True,
     )
@@ -222,7 +238,7 @@ def run_sitl(config: SitlConfig) -> int:
             station_args += ["--vehicles", str(config.vehicles)]
         if config.record_path is not None:
             station_args += ["--record", str(config.record_path)]
-        station = _spawn("groundstation", station_args, logs, stdout=subprocess.PIPE)
+        station = _spawn("groundstation", station_args, logs, to_terminal=True)
         children.append(station)
         deadline = time.monotonic() + config.timeout_s
         while station.popen.poll() is None:

@@ -116,7 +116,6 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             "vehicles",
             "limits",
             "obstacles",
-            "consensus",
         },
     )
     name = reader.string(data, "name")

@@ -26,6 +26,7 @@ SCHEMA_VERSION = 1
 MAX_TRAJECTORY_SAMPLES = 200_000
 MAX_TRAJECTORY_SEGMENTS = 10_000
 MAX_POLYNOMIAL_DEGREE = 15
+MAX_TRAJECTORY_DURATION_S = 900.0
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
@@ -520,6 +521,11 @@ class SampledTrajectory:
         if np.any(steps <= 0.0):
             bad = int(np.argmax(steps <= 0.0))
             raise MessageError(f"trajectory.t_s[{bad + 1}]", "time must increase strictly")
+        if t[-1] > MAX_TRAJECTORY_DURATION_S:
+            raise MessageError(
+                "trajectory.t_s",
+                f"lasts {t[-1]:.1f} s, more than {MAX_TRAJECTORY_DURATION_S:.0f} s",
+            )
         object.__setattr__(self, "t_s", t)
         object.__setattr__(
             self, "position_ned_m", _array("trajectory.position_ned_m", self.position_ned_m, (n, 3))
@@ -619,6 +625,11 @@ class PolynomialTrajectory:
         if not 1 <= coefficients.shape[2] <= MAX_POLYNOMIAL_DEGREE + 1:
             raise MessageError(
                 "trajectory.coefficients", f"degree must be 0..{MAX_POLYNOMIAL_DEGREE}"
+            )
+        if breaks[-1] > MAX_TRAJECTORY_DURATION_S:
+            raise MessageError(
+                "trajectory.breaks_s",
+                f"lasts {breaks[-1]:.1f} s, more than {MAX_TRAJECTORY_DURATION_S:.0f} s",
             )
         object.__setattr__(self, "breaks_s", breaks)
         object.__setattr__(self, "coefficients", coefficients)

@@ -412,7 +412,8 @@ class VehicleNode:
             return "autopilot not connected"
         if kind == CommandKind.LOAD_TRAJECTORY:
             assert command.trajectory is not None
-            validate_trajectory(command.trajectory, self.config.limits)
+            # Off the event loop: checking a long trajectory must not stall the setpoint stream.
+            await asyncio.to_thread(validate_trajectory, command.trajectory, self.config.limits)
             self.trajectories[command.trajectory.trajectory_id] = command.trajectory
             self.trajectories.move_to_end(command.trajectory.trajectory_id)
             while len(self.trajectories) > MAX_STORED_TRAJECTORIES:

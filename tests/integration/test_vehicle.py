@@ -236,11 +236,30 @@ def test_ground_station_loss_holds_within_a_second_then_lands(stack_factory) -> 
     hold_position = stack.position()
     status = stack.link.status(1)
     assert status is not None and status.failsafe == "groundstation_lost"
-    # The 1 s silence timeout, then the hold at once (a control tick plus a status message).
-    assert 0.9 < reaction_s < 1.25
+    # Silence is counted from the last heartbeat (5 Hz, so up to 0.2 s before the pause): the
+    # 1 s timeout, then the hold at once (a control tick plus a status message).
+    assert 0.75 < reaction_s < 1.3
     time.sleep(2.0)
     drift = float(np.linalg.norm(stack.position() - hold_position))
     assert drift <= 0.5
     assert wait_until(lambda: stack.mode() in (VehicleMode.LANDING, VehicleMode.IDLE), 5.0)
     assert wait_until(lambda: stack.mode() == VehicleMode.IDLE, 20.0)
     assert stack.position()[2] > -0.05  # on the ground
+
+
+@pytest.mark.timeout(180)
+def test_attitude_mode_flies_the_trajectory_from_the_vehicles_outer_loop(stack_factory) -> None:
+    stack = stack_factory("--attitude-mode")
+    stack.hover(1.5)
+    start = stack.position()
+    trajectory = cubic_trajectory(start, trajectory_id="attitude")
+    assert stack.command(Command(CommandKind.LOAD_TRAJECTORY, trajectory=trajectory)).accepted
+    assert stack.command(Command(CommandKind.START_TRAJECTORY, trajectory_id="attitude",
+                                 start_unix_s=time.time() + 0.3)).accepted
+    assert wait_until(lambda: stack.mode() == VehicleMode.TRACKING, 2)
+    assert wait_until(lambda: stack.mode() == VehicleMode.HOVER, 10)
+    time.sleep(2.0)  # the outer loop has no integrator: give it time to settle
+    end = trajectory.sample(trajectory.duration_s).position_ned_m
+    assert np.linalg.norm(stack.position() - end) < 0.3
+    status = stack.link.status(1)
+    assert status is not None and status.counters["setpoints_sent"] > 200
