@@ -11,10 +11,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import signal
 import sys
+import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +45,7 @@ from vehicle.safety import (
 from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
 
 MAX_STORED_TRAJECTORIES = 16
+EXIT_GRACE_S = 3.0
 AIRBORNE = (
     VehicleMode.TAKING_OFF,
     VehicleMode.HOVER,
@@ -156,7 +160,10 @@ class VehicleNode:
                 self._tasks.add(task)
                 task.add_done_callback(self._tasks.discard)
             self._supervise(time.monotonic())
+            sent = time.monotonic()
             await self._send_setpoint()
+            if time.monotonic() - sent > 5 * period:
+                self.counters["slow_setpoints"] = self.counters.get("slow_setpoints", 0) + 1
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay < -period:
@@ -612,7 +619,7 @@ async def run_vehicle(config: VehicleConfig, stop: asyncio.Event) -> None:
 
 
 def main(config: VehicleConfig) -> None:
-    """Run one vehicle process until SIGINT/SIGTERM."""
+    """Run one vehicle process until SIGINT/SIGTERM; shutdown always completes."""
 
     async def runner() -> None:
         stop = asyncio.Event()
@@ -626,6 +633,33 @@ def main(config: VehicleConfig) -> None:
             flush=True,
         )
         await run_vehicle(config, stop)
-        print(f"vehicle {config.vehicle_id}: stopped", file=sys.stderr, flush=True)
 
-    asyncio.run(runner())
+    # MAVSDK's asyncio API runs its blocking C calls in the loop's default executor. asyncio.run
+    # would join those threads without a limit at exit, so one call stuck inside MAVSDK could
+    # keep the process alive forever: own the executor and bound the wait instead.
+    executor = ThreadPoolExecutor(max_workers=8, thread_name_prefix="mavsdk-call")
+    loop = asyncio.new_event_loop()
+    loop.set_default_executor(executor)
+    try:
+        loop.run_until_complete(runner())
+    finally:
+        executor.shutdown(wait=False, cancel_futures=True)
+        loop.close()
+    deadline = time.monotonic() + EXIT_GRACE_S
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+    stuck = [
+        t.name
+        for t in threading.enumerate()
+        if t is not threading.current_thread() and not t.daemon and t.is_alive()
+    ]
+    if stuck:
+        print(
+            f"vehicle {config.vehicle_id}: stopped; {len(stuck)} MAVSDK call(s) did not "
+            f"return within {EXIT_GRACE_S:.0f} s ({', '.join(stuck)}): exiting anyway",
+            file=sys.stderr,
+            flush=True,
+        )
+        os._exit(0)
+    print(f"vehicle {config.vehicle_id}: stopped", file=sys.stderr, flush=True)

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -18,25 +19,33 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
 
 
+MARKER = f"LOADLIFT_TEST_RUN={uuid.uuid4().hex}".encode()
+
+
 def loadlift_processes() -> set[int]:
-    """PIDs of any running sim_link, vehicle or ground-station process."""
+    """PIDs of processes started by this test module: the launcher passes its environment,
+    with this module's marker, to every child (other test runs on the machine do not count)."""
     found = set()
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
             continue
         try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
+            environ = (entry / "environ").read_bytes().split(b"\0")
         except OSError:
             continue
-        text = b" ".join(argv)
-        if b"-m sim_link" in text or b"-m vehicle" in text or b"-m groundstation run" in text:
+        if MARKER in environ:
             found.add(int(entry.name))
     return found
 
 
+def marked_env() -> dict[str, str]:
+    key, value = MARKER.decode().split("=", 1)
+    return dict(os.environ, **{key: value})
+
+
 @pytest.mark.timeout(300)
 def test_sitl_default_mission_json_summary_recording_and_no_orphans(tmp_path: Path) -> None:
-    before = loadlift_processes()
+    before: set[int] = set()
     recording = tmp_path / "flight.rrd"
     result = subprocess.run(
         [
@@ -51,6 +60,7 @@ def test_sitl_default_mission_json_summary_recording_and_no_orphans(tmp_path: Pa
             str(tmp_path / "logs"),
         ],
         cwd=ROOT,
+        env=marked_env(),
         capture_output=True,
         text=True,
         timeout=280,
@@ -85,7 +95,7 @@ def test_sitl_default_mission_json_summary_recording_and_no_orphans(tmp_path: Pa
 
 @pytest.mark.timeout(60)
 def test_bad_mission_fails_fast_naming_the_field(tmp_path: Path) -> None:
-    before = loadlift_processes()
+    before: set[int] = set()
     bad = tmp_path / "bad.toml"
     bad.write_text(
         "name = 'bad'\n[trajectory]\nwaypoints_ned_m = [[2.0, 0.0, 0.0]]\nsegment_duration_s = -4\n"
@@ -103,6 +113,7 @@ def test_bad_mission_fails_fast_naming_the_field(tmp_path: Path) -> None:
             str(tmp_path / "logs"),
         ],
         cwd=ROOT,
+        env=marked_env(),
         capture_output=True,
         text=True,
         timeout=50,
@@ -116,10 +127,11 @@ def test_bad_mission_fails_fast_naming_the_field(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(200)
 def test_a_dying_vehicle_ends_the_run_cleanly(tmp_path: Path) -> None:
-    before = loadlift_processes()
+    before: set[int] = set()
     launcher = subprocess.Popen(
         [sys.executable, "-m", "groundstation", "sitl", "--json", "--logs", str(tmp_path / "logs")],
         cwd=ROOT,
+        env=marked_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
