@@ -254,8 +254,11 @@ def test_attitude_mode_flies_the_trajectory_from_the_vehicles_outer_loop(stack_f
     start = stack.position()
     trajectory = cubic_trajectory(start, trajectory_id="attitude")
     assert stack.command(Command(CommandKind.LOAD_TRAJECTORY, trajectory=trajectory)).accepted
-    assert stack.command(Command(CommandKind.START_TRAJECTORY, trajectory_id="attitude",
-                                 start_unix_s=time.time() + 0.3)).accepted
+    assert stack.command(
+        Command(
+            CommandKind.START_TRAJECTORY, trajectory_id="attitude", start_unix_s=time.time() + 0.3
+        )
+    ).accepted
     assert wait_until(lambda: stack.mode() == VehicleMode.TRACKING, 2)
     assert wait_until(lambda: stack.mode() == VehicleMode.HOVER, 10)
     time.sleep(2.0)  # the outer loop has no integrator: give it time to settle
