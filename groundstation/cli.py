@@ -8,6 +8,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -101,6 +102,16 @@ def _sim(args: argparse.Namespace) -> int:
     from sim_link.__main__ import cli
 
     return cli(args.sim_args)
+
+
+def _add_sim_link_analyses(commands: Any, analyses: Any) -> None:
+    """The plant-side analyses and tuning (controllers issue), when present."""
+    try:
+        from sim_link.analysis.cli import add_analyze_parsers, add_tune_parser
+    except ImportError:
+        return
+    add_analyze_parsers(analyses)
+    add_tune_parser(commands)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sitl.add_argument("--timeout-s", type=float, default=600.0)
     sitl.set_defaults(handler=_sitl)
+
+    from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser
+
+    add_plan_parser(commands)
+    analyses = add_analyze_parser(commands)
+    _add_sim_link_analyses(commands, analyses)
 
     missions = commands.add_parser("missions", help="list the shipped missions")
     missions.set_defaults(handler=_missions)

@@ -15,9 +15,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from sim_link.physics.params import FixedLoad, SlungLoad
 from vehicle.interface import Limits
 
-TRAJECTORY_METHODS = ("cubic",)
+TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead")
+DP_MODELS = ("kinematic", "closed-loop")
 LOAD_KINDS = ("none", "fixed", "slung")
 
 
@@ -31,10 +33,19 @@ class PlantSpec:
     load_mass_kg: float = 0.1
     cable_length_m: float = 0.6
 
+    def make_load(self) -> SlungLoad | FixedLoad | None:
+        """The load as the planners model it (and sim_link simulates it)."""
+        if self.load == "slung":
+            return SlungLoad(self.load_mass_kg, self.cable_length_m)
+        if self.load == "fixed":
+            return FixedLoad(self.load_mass_kg, (0.0, 0.0, 0.05))
+        return None
+
 
 @dataclass(frozen=True)
 class TrajectorySpec:
     method: str
+    dp_model: str
     altitude_m: float
     segment_duration_s: float
     hold_s: float
@@ -136,13 +147,21 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
 
     t = reader.table(data, "trajectory")
     reader.keys(
-        t, "trajectory", {"method", "altitude_m", "segment_duration_s", "hold_s", "waypoints_ned_m"}
+        t,
+        "trajectory",
+        {"method", "altitude_m", "segment_duration_s", "hold_s", "waypoints_ned_m", "dp_model"},
     )
     method = t.get("method", "cubic")
     if method not in TRAJECTORY_METHODS:
         raise MissionError(
             f"{source}: trajectory.method: must be one of "
             f"{', '.join(TRAJECTORY_METHODS)}, got {method!r}"
+        )
+    dp_model = t.get("dp_model", "kinematic")
+    if dp_model not in DP_MODELS:
+        raise MissionError(
+            f"{source}: trajectory.dp_model: must be one of {', '.join(DP_MODELS)}, "
+            f"got {dp_model!r}"
         )
     waypoints = t.get("waypoints_ned_m")
     if not isinstance(waypoints, list) or not waypoints:
@@ -155,6 +174,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     )
     trajectory = TrajectorySpec(
         method=method,
+        dp_model=dp_model,
         altitude_m=reader.number(t, "trajectory.altitude_m", 1.5, low=0.3, high=100.0),
         segment_duration_s=reader.number(
             t, "trajectory.segment_duration_s", 4.0, low=0.2, high=600.0

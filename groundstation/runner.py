@@ -21,7 +21,8 @@ import numpy as np
 from groundstation.fleet import Fleet, FleetError
 from groundstation.link import FleetLink, TelemetryRecord
 from groundstation.mission import Mission
-from groundstation.planning.cubic import cubic_chain
+from groundstation.planning.dispatch import plan_trajectory
+from sim_link.physics.params import hummingbird
 from vehicle.interface import Trajectory, VehicleMode
 
 RESIDUAL_WINDOW_S = 5.0
@@ -41,28 +42,36 @@ class Progress:
 
 
 def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajectory:
+    """The vehicle's trajectory from its hover point with the mission's method; it ends at the
+    last waypoint (the hold is flown as a hover after it)."""
     spec = mission.trajectory
     waypoints = [start_ned_m + np.array(w) for w in spec.waypoints_ned_m]
-    return cubic_chain(
+    load = mission.plant.make_load()
+    result = plan_trajectory(
+        spec.method,
         start_ned_m,
         waypoints,
         spec.segment_duration_s,
-        spec.hold_s,
+        hummingbird,
+        load,
+        dp_model=spec.dp_model,
         trajectory_id=f"{mission.name}-v{vehicle_id}"[:64],
     )
+    return result.trajectory
 
 
 def summarize(
-    mission: Mission,
     link: FleetLink,
     vehicle_id: int,
     start_unix_s: float,
+    move_end_unix_s: float,
     first_unix_s: float,
     landed_unix_s: float,
 ) -> dict[str, Any]:
+    """Residual swing in the 5 s after ``move_end_unix_s``, tracking during the move."""
     history = link.history(vehicle_id)
     samples = [r.telemetry for r in history]
-    move_end = start_unix_s + mission.move_duration_s
+    move_end = move_end_unix_s
     window = [
         t
         for t in samples
@@ -118,6 +127,7 @@ def run_mission(
     refresher.start()
     first = time.time()
     start = math.nan
+    move_end = math.nan
     summary: dict[str, Any] = {"ok": False, "mission": mission.name}
     try:
         progress.phase = "waiting for vehicles"
@@ -140,13 +150,14 @@ def run_mission(
         start = fleet.start_together({i: t.trajectory_id for i, t in trajectories.items()})
         progress.phase = "flying the trajectory"
         duration = max(t.duration_s for t in trajectories.values())
-        deadline = start + duration + 0.5
+        move_end = start + duration
+        deadline = move_end + mission.trajectory.hold_s
         while time.time() < deadline:
             for i in ids:
                 if fleet.mode(i) not in (VehicleMode.TRACKING, VehicleMode.HOVER):
                     raise FleetError(f"vehicle {i} left the trajectory: {fleet._reason(i)}")
             time.sleep(0.05)
-            if time.time() > start + mission.move_duration_s:
+            if time.time() > move_end:
                 progress.phase = "holding (residual swing)"
         progress.phase = "landing"
         fleet.land()
@@ -154,7 +165,7 @@ def run_mission(
         summary = {
             "ok": True,
             "mission": mission.name,
-            "vehicles": [summarize(mission, link, i, start, first, landed) for i in ids],
+            "vehicles": [summarize(link, i, start, move_end, first, landed) for i in ids],
         }
     except FleetError as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
@@ -165,7 +176,7 @@ def run_mission(
             summary["land_error"] = str(land_error)
         landed = time.time()
         if math.isfinite(start):
-            summary["vehicles"] = [summarize(mission, link, i, start, first, landed) for i in ids]
+            summary["vehicles"] = [summarize(link, i, start, move_end, first, landed) for i in ids]
     finally:
         stop_refresh.set()
         refresher.join(timeout=1.0)

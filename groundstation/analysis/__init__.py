@@ -1,0 +1,1 @@
+"""Offline analysis of flight logs (power spectral density of the load swing, ...)."""

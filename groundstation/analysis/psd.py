@@ -1,0 +1,110 @@
+"""Total power of the load-angle signals, as the seed's table 5.1 (section 5.2.2).
+
+The power spectral density of each load angle comes from Welch's method
+(``scipy.signal.welch``, mean removed per segment); its integral over frequency is the signal's
+total power ``P_tot``. Angles are converted to degrees first, as in the seed's table (so
+``P_tot`` is in deg^2; the seed labels it [W]).
+
+Input format (a load-angle log), either
+
+- CSV: a header line ``t,phi,theta`` then one row per sample: time [s], phi_L [rad],
+  theta_L [rad], in the plant's convention (ARCHITECTURE.md); other columns are ignored, or
+- NPZ: ``numpy.savez(path, t=..., phi=..., theta=...)`` with the same units.
+
+Samples must be evenly spaced (the rate is taken from the median step). ``write_log`` writes the
+CSV form. Cut the part of the flight to analyze with ``start_s`` / ``end_s`` (the seed keeps the
+swing-free part).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.signal import welch
+
+SIGNALS = ("phi", "theta")
+
+
+@dataclass(frozen=True)
+class LoadAngleLog:
+    t_s: np.ndarray
+    phi_rad: np.ndarray
+    theta_rad: np.ndarray
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t_s, float)
+        if t.ndim != 1 or len(t) < 8:
+            raise ValueError(f"a load-angle log needs at least 8 samples, got {t.shape}")
+        for name in ("phi_rad", "theta_rad"):
+            if np.shape(getattr(self, name)) != t.shape:
+                raise ValueError(f"{name} must have one value per time sample")
+        for name in ("t_s", "phi_rad", "theta_rad"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} must be finite")
+        if np.any(np.diff(t) <= 0.0):
+            raise ValueError("t must increase strictly")
+
+    def between(self, start_s: float | None, end_s: float | None) -> LoadAngleLog:
+        keep = np.ones(len(self.t_s), bool)
+        if start_s is not None:
+            keep &= self.t_s >= start_s
+        if end_s is not None:
+            keep &= self.t_s <= end_s
+        return LoadAngleLog(self.t_s[keep], self.phi_rad[keep], self.theta_rad[keep])
+
+
+def read_log(path: Path) -> LoadAngleLog:
+    """Read a CSV or NPZ load-angle log (see the module docstring); ``ValueError`` if bad."""
+    if path.suffix.lower() == ".npz":
+        with np.load(path) as data:
+            missing = [k for k in ("t", "phi", "theta") if k not in data]
+            if missing:
+                raise ValueError(f"{path}: missing arrays {missing} (need t, phi, theta)")
+            return LoadAngleLog(data["t"], data["phi"], data["theta"])
+    with path.open(newline="") as file:
+        reader = csv.DictReader(file)
+        header = [h.strip() for h in reader.fieldnames or []]
+        missing = [k for k in ("t", "phi", "theta") if k not in header]
+        if missing:
+            raise ValueError(f"{path}: header lacks {missing} (need t,phi,theta)")
+        rows = []
+        for line, row in enumerate(reader, start=2):
+            clean = {k.strip(): v for k, v in row.items() if k is not None}
+            try:
+                rows.append([float(clean["t"]), float(clean["phi"]), float(clean["theta"])])
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}:{line}: t, phi, theta must be numbers") from None
+    data = np.array(rows, float).reshape(-1, 3)
+    return LoadAngleLog(data[:, 0], data[:, 1], data[:, 2])
+
+
+def write_log(path: Path, t_s: np.ndarray, phi_rad: np.ndarray, theta_rad: np.ndarray) -> None:
+    with path.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["t", "phi", "theta"])
+        for row in zip(t_s, phi_rad, theta_rad, strict=True):
+            writer.writerow([f"{v:.9g}" for v in row])
+
+
+@dataclass(frozen=True)
+class SignalPower:
+    signal: str
+    total_power_deg2: float
+    peak_frequency_hz: float
+
+
+def load_angle_power(log: LoadAngleLog, segment_s: float = 10.0) -> list[SignalPower]:
+    """Welch PSD of phi_L and theta_L in degrees and its integral, per signal."""
+    rate_hz = 1.0 / float(np.median(np.diff(log.t_s)))
+    per_segment = max(8, min(len(log.t_s), round(segment_s * rate_hz)))
+    result = []
+    for name, values in zip(SIGNALS, (log.phi_rad, log.theta_rad), strict=True):
+        frequency, density = welch(np.degrees(values), fs=rate_hz, nperseg=per_segment)
+        total = float(np.trapezoid(density, frequency))
+        peak = float(frequency[int(np.argmax(density))]) if total > 0.0 else math.nan
+        result.append(SignalPower(name, total, peak))
+    return result
