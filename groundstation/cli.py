@@ -34,12 +34,6 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _demo(args: argparse.Namespace) -> int:
-    from groundstation.demo import run_demo
-
-    return run_demo(json_output=args.json, speed=args.speed)
-
-
 def _run(args: argparse.Namespace) -> int:
     from groundstation.link import GroundZenohSettings
     from groundstation.mission import MissionError, load_mission
@@ -59,17 +53,21 @@ def _run(args: argparse.Namespace) -> int:
         listen=tuple(args.zenoh_listen) if args.zenoh_listen else ("tcp/127.0.0.1:7447",),
         connect=tuple(args.zenoh_connect or ()),
     )
-    summary = main(
-        StationConfig(
-            mission=mission,
-            zenoh=zenoh,
-            keys=Keys(args.prefix, args.fleet),
-            record_path=args.record,
-            viewer=args.viewer,
-            json_output=args.json,
-            discovery_timeout_s=args.discovery_timeout_s,
+    try:
+        summary = main(
+            StationConfig(
+                mission=mission,
+                zenoh=zenoh,
+                keys=Keys(args.prefix, args.fleet),
+                record_path=args.record,
+                viewer=args.viewer,
+                json_output=args.json,
+                discovery_timeout_s=args.discovery_timeout_s,
+            )
         )
-    )
+    except Exception as error:  # Zenoh (bad endpoint, bad config), the viewer: say it, plainly
+        print(f"groundstation: error: {error}", file=sys.stderr)
+        return 1
     return 0 if summary.get("ok") else 1
 
 
@@ -136,19 +134,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--rate-hz", type=float, default=50.0, help="link: setpoint and telemetry rate"
     )
     bench.set_defaults(handler=_bench)
-
-    demo = commands.add_parser(
-        "demo",
-        help="fly the reference maneuver on the built-in plant through MAVSDK",
-        description=(
-            "Start `python -m sim_link`, connect MAVSDK, take off to 1.5 m, fly 2 m north in 4 s "
-            "on a cubic trajectory in offboard, hold 5 s, land, and report the load's residual "
-            "swing."
-        ),
-    )
-    demo.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
-    demo.add_argument("--speed", type=float, default=1.0, help="sim speed factor")
-    demo.set_defaults(handler=_demo)
 
     viewer_help = (
         "live Rerun view: spawn the native viewer, serve the web viewer (prints its URL), or none"
@@ -240,8 +225,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Every (sub)command's --help lists the defaults."""
+    parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _show_defaults(child)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    if arguments[:1] == ["sim"]:
+        # Everything after "sim" belongs to sim_link's own parser (--help included).
+        from sim_link.__main__ import cli
+
+        return cli(arguments[1:])
+    parser = build_parser()
+    _show_defaults(parser)
+    args = parser.parse_args(arguments)
     return int(args.handler(args))
 
 

@@ -16,7 +16,7 @@ class FleetError(RuntimeError):
 
 class Fleet:
     def __init__(
-        self, link: FleetLink, vehicle_ids: Sequence[int], command_timeout_s: float = 10.0
+        self, link: FleetLink, vehicle_ids: Sequence[int], command_timeout_s: float = 20.0
     ) -> None:
         self.link = link
         self.ids = list(vehicle_ids)
@@ -85,8 +85,9 @@ class Fleet:
         self.command_all(lambda i: Command(CommandKind.LOAD_TRAJECTORY, trajectory=trajectories[i]))
 
     def start_together(self, trajectory_ids: dict[int, str], lead_s: float = 1.0) -> float:
-        """Start every vehicle's trajectory at one Unix time ``lead_s`` from now; returns it."""
-        start = time.time() + lead_s
+        """Start every vehicle's trajectory at one Unix time, ``lead_s`` plus 0.5 s per vehicle
+        from now (the starts are sent one by one); returns it."""
+        start = time.time() + lead_s + 0.5 * len(self.ids)
         self.command_all(
             lambda i: Command(
                 CommandKind.START_TRAJECTORY, trajectory_id=trajectory_ids[i], start_unix_s=start

@@ -270,9 +270,14 @@ def run_sitl(config: SitlConfig) -> int:
     except RuntimeError as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        # A second Ctrl-C must not cut the cleanup short: the children have their own sessions
+        # and would be left running.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         for child in reversed(children):  # ground station first, the plant last
             child.stop()
+        signal.signal(signal.SIGINT, previous_int)
+        signal.signal(signal.SIGTERM, previous)
     summary["logs"] = str(logs)
     if config.json_output:
         print(json.dumps(summary))

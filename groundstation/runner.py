@@ -9,6 +9,7 @@ reference during the move), duration, failsafe events and rejected inputs.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -19,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from groundstation.fleet import Fleet, FleetError
-from groundstation.link import FleetLink, TelemetryRecord
+from groundstation.link import FleetLink
 from groundstation.mission import Mission
-from groundstation.planning.dispatch import plan_trajectory
+from groundstation.planning.dispatch import plan_trajectory, shifted
 from sim_link.physics.params import hummingbird
 from vehicle.interface import Trajectory, VehicleMode
 
@@ -134,16 +135,29 @@ def run_mission(
         fleet.wait_present(discovery_timeout_s)
         fleet.wait_mode([VehicleMode.IDLE], 30.0, "every vehicle ready on the ground (IDLE)")
         first = time.time()
-        progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
-        fleet.take_off(mission.trajectory.altitude_m)
-        time.sleep(1.0)  # let the load settle under the hover
-        progress.phase = "planning and uploading"
+        # Plan on the ground: planning can take seconds (Nelder-Mead, a cold numba cache) and
+        # must not delay the heartbeat while the vehicles hover. Each plan starts at the
+        # vehicle's predicted hover point and is moved to the point it really reaches.
+        progress.phase = f"planning ({mission.trajectory.method})"
+        predicted: dict[int, np.ndarray] = {}
         trajectories: dict[int, Trajectory] = {}
         for i in ids:
             record = link.latest(i)
             if record is None:
                 raise FleetError(f"vehicle {i}: no telemetry")
-            trajectories[i] = plan(mission, np.array(record.telemetry.position_ned_m), i)
+            predicted[i] = np.array(record.telemetry.position_ned_m)
+            predicted[i][2] -= mission.trajectory.altitude_m
+            trajectories[i] = plan(mission, predicted[i], i)
+        progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
+        fleet.take_off(mission.trajectory.altitude_m)
+        time.sleep(1.0)  # let the load settle under the hover
+        progress.phase = "uploading"
+        for i in ids:
+            record = link.latest(i)
+            if record is None:
+                raise FleetError(f"vehicle {i}: no telemetry")
+            hover = np.array(record.telemetry.position_ned_m)
+            trajectories[i] = shifted(trajectories[i], hover - predicted[i])
             if on_plan is not None:
                 on_plan(i, trajectories[i])
         fleet.upload(trajectories)
@@ -167,7 +181,7 @@ def run_mission(
             "mission": mission.name,
             "vehicles": [summarize(link, i, start, move_end, first, landed) for i in ids],
         }
-    except FleetError as error:
+    except (FleetError, ValueError, RuntimeError) as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
         progress.phase = "failed; landing"
         try:
@@ -177,18 +191,13 @@ def run_mission(
         landed = time.time()
         if math.isfinite(start):
             summary["vehicles"] = [summarize(link, i, start, move_end, first, landed) for i in ids]
+    except BaseException:
+        # Interrupted or an unexpected error: never leave the vehicles in the air on purpose.
+        with contextlib.suppress(Exception):
+            fleet.land(timeout_s=30.0)
+        raise
     finally:
         stop_refresh.set()
         refresher.join(timeout=1.0)
     progress.phase = "done" if summary["ok"] else "failed"
     return summary
-
-
-def telemetry_fanout(
-    *consumers: Callable[[TelemetryRecord], None],
-) -> Callable[[TelemetryRecord], None]:
-    def fan(record: TelemetryRecord) -> None:
-        for consume in consumers:
-            consume(record)
-
-    return fan

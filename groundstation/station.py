@@ -91,6 +91,7 @@ def main(config: StationConfig) -> dict[str, Any]:
                     live.update(Text(progress.line()))
     finally:
         signal.signal(signal.SIGTERM, previous)
+        console.line()  # end the progress line before the summary
         if sink is not None:
             sink.close()
     if config.record_path is not None:

@@ -8,6 +8,8 @@ lets a bad packet reach the controller.
 
 The load state is published from a separate component (``LOAD_COMPONENT_ID``, as a motion
 capture system would) as DEBUG_FLOAT_ARRAY named "LOAD" (array_id 1); see ``LOAD_FIELDS``.
+With the adaptive-fl controller the autopilot component also streams its CoG estimate as
+DEBUG_VECT named "COG_EST" (x, y, z = r_G hat, body FRD, m; time_usec = time since boot).
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ from sim_link.physics import dynamics as dyn
 
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 LOAD_COMPONENT_ID = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+COG_ESTIMATE_NAME = b"COG_EST"
+"""DEBUG_VECT name of the adaptive controller's CoG estimate (from the autopilot component)."""
 LOAD_ARRAY_NAME = b"LOAD"
 LOAD_ARRAY_ID = 1
 LOAD_FIELDS = (
@@ -89,6 +93,7 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "HOME_POSITION": 0.5,
     "BATTERY_STATUS": 1.0,
     "SYSTEM_TIME": 1.0,
+    "COG_EST": 10.0,  # adaptive-fl only
 }
 GCS_RATES_HZ: dict[str, float] = {
     "LOAD": 10.0,  # first: the position of the same tick then carries its stamp
@@ -103,6 +108,7 @@ GCS_RATES_HZ: dict[str, float] = {
     "HOME_POSITION": 0.5,
     "BATTERY_STATUS": 0.5,
     "SYSTEM_TIME": 1.0,
+    "COG_EST": 10.0,  # adaptive-fl only
 }
 MESSAGE_IDS: dict[str, int] = {
     "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -118,6 +124,7 @@ MESSAGE_IDS: dict[str, int] = {
     "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
     "SYSTEM_TIME": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
     "LOAD": mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
+    "COG_EST": mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
 }
 NAMES_BY_ID = {v: k for k, v in MESSAGE_IDS.items()}
 
@@ -957,6 +964,17 @@ class VehicleEndpoint:
                 array_id=LOAD_ARRAY_ID,
                 data=[float(v) for v in data],
             )
+        if name == "COG_EST":
+            estimate = vehicle.cog_estimate_m
+            if estimate is None:
+                return None
+            return mavlink.MAVLink_debug_vect_message(
+                name=COG_ESTIMATE_NAME,
+                time_usec=usec,
+                x=estimate[0],
+                y=estimate[1],
+                z=estimate[2],
+            )
         return None
 
 
@@ -980,7 +998,7 @@ def _euler(q: np.ndarray) -> tuple[float, float, float]:
 
 def _udp_socket(host: str, port: int) -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # No SO_REUSEADDR: on UDP it would let a second sim_link bind the same port silently.
     try:
         sock.bind((host, port))
     except OSError as error:

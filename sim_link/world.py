@@ -8,7 +8,6 @@ reports in the same frame.
 
 from __future__ import annotations
 
-import enum
 import math
 import selectors
 import signal
@@ -18,17 +17,11 @@ import time
 from dataclasses import dataclass, field
 
 from sim_link.autopilot.controller import ControllerGains
+from sim_link.autopilot.laws import ControllerKind, LawGains
 from sim_link.autopilot.px4 import AutopilotParams, Px4Autopilot
 from sim_link.autopilot.vehicle_sim import SimulatedVehicle
 from sim_link.mavlink_endpoint import Home, VehicleEndpoint
-from sim_link.physics.params import FixedLoad, Load, SlungLoad, _vector3, preset
-
-
-class LoadKind(enum.Enum):
-    NONE = "none"
-    FIXED = "fixed"
-    SLUNG = "slung"
-
+from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, _vector3, preset
 
 MAX_VEHICLES = 16
 
@@ -58,6 +51,8 @@ class WorldConfig:
     duration_s: float | None = None
     autopilot: AutopilotParams = field(default_factory=AutopilotParams)
     gains: ControllerGains = field(default_factory=ControllerGains)
+    controller: ControllerKind = ControllerKind.CASCADE  # flight-control law of every vehicle
+    law_gains: LawGains | None = None  # gains of a non-cascade law (its defaults when None)
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicles <= MAX_VEHICLES:
@@ -68,12 +63,32 @@ class WorldConfig:
         if not isinstance(self.load, LoadKind):
             raise ValueError(f"load must be one of none, fixed, slung; got {self.load!r}")
         _vector3("cog_offset_m", self.cog_offset_m)
+        if not isinstance(self.controller, ControllerKind):
+            known = ", ".join(k.value for k in ControllerKind)
+            raise ValueError(f"controller must be one of {known}; got {self.controller!r}")
+        if self.law_gains is not None:
+            expected = self.controller.default_gains()
+            if expected is None or type(self.law_gains) is not type(expected):
+                raise ValueError(
+                    f"law_gains: {type(self.law_gains).__name__} do not fit controller "
+                    f"{self.controller.value}"
+                )
         self.make_load()  # raises ValueError naming the load field
         steps = self.tick_s / self.dt_s
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(
                 f"tick_s ({self.tick_s}) must be a whole multiple of dt_s ({self.dt_s})"
             )
+        for name in (
+            "offboard_remote_port_base",
+            "offboard_local_port_base",
+            "gcs_local_port_base",
+        ):
+            base = getattr(self, name)
+            if not 1 <= base <= 65535 - self.vehicles:
+                raise ValueError(f"{name} must be in 1..{65535 - self.vehicles}, got {base}")
+        if not 1 <= self.gcs_remote_port <= 65535:
+            raise ValueError(f"gcs_remote_port must be in 1..65535, got {self.gcs_remote_port}")
         if not (math.isfinite(self.spacing_m) and self.spacing_m >= 0.0):
             raise ValueError(f"spacing_m must be >= 0, got {self.spacing_m}")
         if self.duration_s is not None and not (
@@ -106,6 +121,8 @@ class World:
                     config.cog_offset_m,
                     config.gains,
                     config.dt_s,
+                    controller=config.controller,
+                    law_gains=config.law_gains,
                 )
                 vehicle.reset((0.0, config.spacing_m * i, 0.0))
                 autopilot = Px4Autopilot(vehicle, config.autopilot)
@@ -215,7 +232,7 @@ def main(config: WorldConfig) -> None:
             )
             print(
                 f"sim_link: {config.vehicles} vehicle(s), load {config.load.value}, "
-                f"speed x{config.speed}; {ports}",
+                f"controller {config.controller.value}, speed x{config.speed}; {ports}",
                 file=sys.stderr,
                 flush=True,
             )

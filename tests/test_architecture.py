@@ -62,3 +62,16 @@ def test_pure_cores_open_no_sockets_and_read_no_clocks() -> None:
                     assert module.split(".")[0] not in {"socket", "time", "asyncio", "selectors"}, (
                         f"{path.name} imports {module}"
                     )
+
+
+@pytest.mark.parametrize(
+    ("library", "allowed"),
+    [("mavsdk", {"vehicle/autopilot.py"}), ("rerun", {"groundstation/viz/rerun_sink.py"})],
+)
+def test_one_module_owns_each_edge_library(library: str, allowed: set[str]) -> None:
+    importers = set()
+    for package in ("sim_link", "vehicle", "groundstation"):
+        for path, names in imported_packages(package).items():
+            if any(n.split(".")[0] == library for n in names):
+                importers.add(path)
+    assert importers == allowed

@@ -541,6 +541,11 @@ class SampledTrajectory:
     def duration_s(self) -> float:
         return float(self.t_s[-1])
 
+    @property
+    def has_yaw(self) -> bool:
+        """False: the trajectory leaves the heading to the vehicle (it keeps its own)."""
+        return self.yaw_rad is not None
+
     def sample(self, t_s: float) -> TrajectorySample:
         t = self.t_s
         zero = np.zeros(3)
@@ -637,6 +642,11 @@ class PolynomialTrajectory:
     @property
     def duration_s(self) -> float:
         return float(self.breaks_s[-1])
+
+    @property
+    def has_yaw(self) -> bool:
+        """False: the trajectory leaves the heading to the vehicle (it keeps its own)."""
+        return bool(self.coefficients.shape[1] == 4)
 
     def sample(self, t_s: float) -> TrajectorySample:
         clamped = min(max(t_s, 0.0), self.duration_s)
@@ -765,7 +775,7 @@ class Command:
             body["trajectory_id"] = self.trajectory_id
         if self.start_unix_s is not None:
             body["start_unix_s"] = self.start_unix_s
-        return _frame(MessageType.COMMAND, json.dumps(body, allow_nan=True).encode())
+        return _frame(MessageType.COMMAND, json.dumps(body, allow_nan=False).encode())
 
     @classmethod
     def decode(cls, payload: bytes) -> Command:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vehicle.autopilot import AutopilotError, AutopilotLink
+from vehicle.autopilot import LOAD_FRESH_S, AutopilotError, AutopilotLink
 from vehicle.interface import (
     Command,
     CommandKind,
@@ -116,6 +116,8 @@ class VehicleNode:
             "setpoints_sent": 0,
         }
         self._failsafe_since = math.inf
+        self._failsafe_landing = False
+        self._entering_offboard = False
         self._offboard_lost_since = math.inf
         self._status_dirty = True
         self._command_lock = asyncio.Lock()
@@ -144,9 +146,15 @@ class VehicleNode:
             asyncio.create_task(self._telemetry_loop(stop)),
             asyncio.create_task(self._status_loop(stop)),
         ]
+        stopper = asyncio.create_task(stop.wait())
         try:
-            await stop.wait()
+            done, _ = await asyncio.wait([stopper, *loops], return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                if task is not stopper and not task.cancelled() and task.exception():
+                    # A loop died: the vehicle must not keep reporting a healthy mode.
+                    raise RuntimeError(f"vehicle loop failed: {task.exception()!r}")
         finally:
+            stopper.cancel()
             for task in loops + list(self._tasks):
                 task.cancel()
             await asyncio.gather(*loops, *self._tasks, return_exceptions=True)
@@ -188,7 +196,9 @@ class VehicleNode:
             deadline = time.monotonic() + period
             while not stop.is_set():
                 load = self.autopilot.state.load
-                load_live = load is not None and time.monotonic() - load.received_monotonic_s < 0.1
+                load_live = (
+                    load is not None and time.monotonic() - load.received_monotonic_s < LOAD_FRESH_S
+                )
                 if position_new.is_set() and (load_new.is_set() or not load_live):
                     break
                 remaining = deadline - time.monotonic()
@@ -241,11 +251,15 @@ class VehicleNode:
 
         if self.mode == VehicleMode.TAKING_OFF:
             target = self.hold_point[2]
-            if state.flight_mode_name == "HOLD" and abs(state.position_ned_m[2] - target) < 0.25:
+            if (
+                state.flight_mode_name == "HOLD"
+                and abs(state.position_ned_m[2] - target) < 0.25
+                and not self._entering_offboard
+            ):
+                self._entering_offboard = True
                 task = asyncio.create_task(self._enter_offboard_hover())
                 self._tasks.add(task)
                 task.add_done_callback(self._tasks.discard)
-                self._set_mode(VehicleMode.HOVER, "take-off complete; entering offboard hover")
         if (
             self.mode in (VehicleMode.LANDING, VehicleMode.ARMED, VehicleMode.HOLD)
             and not state.armed
@@ -275,6 +289,7 @@ class VehicleNode:
         if self.mode in offboard_modes and lost and not self.failsafe:
             self.failsafe = "groundstation_lost"
             self._failsafe_since = now
+            self._failsafe_landing = False
             self.counters["failsafe_events"] += 1
             self.active = None
             self._hold_here()
@@ -288,7 +303,9 @@ class VehicleNode:
             self.failsafe == "groundstation_lost"
             and self.mode == VehicleMode.HOLD
             and now - self._failsafe_since > self.config.groundstation_lost_land_delay_s
+            and not self._failsafe_landing
         ):
+            self._failsafe_landing = True  # one attempt; a failure is reported, not retried
             self._set_mode(VehicleMode.LANDING, "ground station lost: landing")
             task = asyncio.create_task(self._land_quietly())
             self._tasks.add(task)
@@ -299,17 +316,28 @@ class VehicleNode:
             if t > self.active.trajectory.duration_s:
                 end = self.active.trajectory.sample(self.active.trajectory.duration_s)
                 self.hold_point = np.array(end.position_ned_m)
-                self.hold_yaw = end.yaw_rad
+                if self.active.trajectory.has_yaw:
+                    self.hold_yaw = end.yaw_rad
                 finished = self.active.trajectory.trajectory_id
                 self.active = None
                 self._set_mode(VehicleMode.HOVER, f"trajectory {finished} done; hovering")
 
     async def _enter_offboard_hover(self) -> None:
-        self._hold_here()
+        """After take-off: offboard hover at the reached point. Under the command lock, so a
+        command (land, say) runs before or after it, never in the middle."""
         try:
-            await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
-        except AutopilotError as error:
-            self._set_mode(VehicleMode.HOLD, f"could not enter offboard: {error}")
+            async with self._command_lock:
+                if self.mode != VehicleMode.TAKING_OFF:
+                    return  # a command took over while we waited
+                self._hold_here()
+                try:
+                    await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+                except AutopilotError as error:
+                    self._set_mode(VehicleMode.HOLD, f"could not enter offboard: {error}")
+                    return
+                self._set_mode(VehicleMode.HOVER, "take-off complete; hovering in offboard")
+        finally:
+            self._entering_offboard = False
 
     async def _land_quietly(self) -> None:
         try:
@@ -325,11 +353,12 @@ class VehicleNode:
         if self.mode == VehicleMode.TRACKING and self.active is not None:
             t = time.time() - self.active.start_unix_s
             sample = self.active.trajectory.sample(t)
+            yaw = sample.yaw_rad if self.active.trajectory.has_yaw else self.hold_yaw
             return Setpoint(
                 sample.position_ned_m,
                 sample.velocity_ned_m_s,
                 sample.acceleration_ned_m_s2,
-                sample.yaw_rad,
+                yaw,
             )
         if self.mode in (VehicleMode.HOVER, VehicleMode.HOLD) and np.all(
             np.isfinite(self.hold_point)
@@ -374,6 +403,9 @@ class VehicleNode:
             self.counters["setpoints_sent"] += 1
         except AutopilotError:
             pass  # the link supervision reports it; the loop keeps its rate
+        except ValueError:
+            # Non-finite state in attitude mode (estimator loss): nothing sent, counted.
+            self.counters["rejected_inputs"] += 1
 
     # --- commands ------------------------------------------------------------------------------
 
@@ -536,18 +568,22 @@ class VehicleNode:
             armed=state.armed,
             mode=self.mode,
             flight_mode=int(state.flight_mode),
-            load_valid=load is not None,
+            load_valid=self._load_fresh(),
             autopilot_connected=state.connected,
             battery_remaining=state.battery_remaining,
             battery_voltage_v=state.battery_voltage_v,
         )
+
+    def _load_fresh(self) -> bool:
+        load = self.autopilot.state.load
+        return load is not None and time.monotonic() - load.received_monotonic_s < LOAD_FRESH_S
 
     def _sample_time(self) -> float:
         """Unix time of the current sample: the load tracker's stamp while its stream is live
         (the plant's own sample time), else when the position arrived."""
         state = self.autopilot.state
         load = state.load
-        if load is not None and time.monotonic() - load.received_monotonic_s < 0.1:
+        if load is not None and time.monotonic() - load.received_monotonic_s < LOAD_FRESH_S:
             return load.sample_unix_s
         return _finite_or(state.position_sample_unix_s, time.time())
 

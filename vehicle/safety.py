@@ -114,6 +114,14 @@ class AttitudeGains:
     velocity_p: float = 2.5  # 1/s
     hover_thrust: float = 0.1174  # hummingbird with the 0.1 kg reference load
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.hover_thrust) and 0.0 < self.hover_thrust < 1.0):
+            raise ValueError(f"hover_thrust must be in (0, 1), got {self.hover_thrust}")
+        for name in ("position_p", "velocity_p"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be > 0, got {value}")
+
 
 def attitude_setpoint(
     setpoint: Setpoint,

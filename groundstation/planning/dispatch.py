@@ -8,6 +8,7 @@ import numpy as np
 
 from groundstation.planning.swing import PlanResult, SwingFreeProblem
 from sim_link.physics.params import Load, QuadrotorParams
+from vehicle.interface import PolynomialTrajectory, SampledTrajectory, Trajectory
 
 METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead")
 DP_MODELS = ("kinematic", "closed-loop")
@@ -68,10 +69,26 @@ def plan_trajectory(
     return result
 
 
+def shifted(trajectory: Trajectory, offset_ned_m: Sequence[float] | np.ndarray) -> Trajectory:
+    """The same trajectory translated by ``offset_ned_m`` (planners are translation invariant,
+    so a plan made before take-off fits the point the vehicle actually reached)."""
+    offset = np.asarray(offset_ned_m, dtype=float)
+    if isinstance(trajectory, SampledTrajectory):
+        return SampledTrajectory(
+            trajectory.trajectory_id,
+            trajectory.t_s,
+            trajectory.position_ned_m + offset,
+            trajectory.velocity_ned_m_s,
+            trajectory.acceleration_ned_m_s2,
+            trajectory.yaw_rad,
+        )
+    coefficients = np.array(trajectory.coefficients)
+    coefficients[:, :3, 0] += offset
+    return PolynomialTrajectory(trajectory.trajectory_id, trajectory.breaks_s, coefficients)
+
+
 def _renamed(result: PlanResult, trajectory_id: str) -> PlanResult:
     from dataclasses import replace
-
-    from vehicle.interface import PolynomialTrajectory, SampledTrajectory
 
     t = result.trajectory
     if isinstance(t, SampledTrajectory):
