@@ -103,11 +103,9 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _add_sim_link_analyses(commands: Any, analyses: Any) -> None:
-    """The plant-side analyses and tuning (controllers issue), when present."""
-    try:
-        from sim_link.analysis.cli import add_analyze_parsers, add_tune_parser
-    except ImportError:
-        return
+    """The plant-side analyses (CoG step, stability) and the self-tuning."""
+    from sim_link.analysis.cli import add_analyze_parsers, add_tune_parser
+
     add_analyze_parsers(analyses)
     add_tune_parser(commands)
 

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
+from sim_link.autopilot.controller import ControllerGains
+from sim_link.autopilot.laws import ControllerKind, LawGains, gains_from_dict
 from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import PRESETS
 from sim_link.world import MAX_VEHICLES, LoadKind, WorldConfig, main
@@ -64,6 +68,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="vehicle CoG offset from the body origin, FRD",
     )
     parser.add_argument(
+        "--controller",
+        choices=[k.value for k in ControllerKind],
+        default=None,
+        help="flight-control law: cascade (PX4-like, the default), lead-lag (seed 3.1), fl "
+        "(feedback linearization, 3.2) or adaptive-fl (adaptive CoG estimate, 4.2; streams "
+        "DEBUG_VECT COG_EST)",
+    )
+    parser.add_argument(
+        "--gains",
+        type=Path,
+        default=None,
+        metavar="GAINS.json",
+        help="controller gains file, e.g. written by `loadlift tune --output`; sets the "
+        "controller when --controller is not given",
+    )
+    parser.add_argument(
         "--home",
         type=_triple,
         default=(47.397742, 8.545594, 488.0),
@@ -98,8 +118,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _controller_and_gains(
+    args: argparse.Namespace,
+) -> tuple[ControllerKind, ControllerGains | None, LawGains | None]:
+    controller = ControllerKind(args.controller) if args.controller else None
+    if args.gains is None:
+        return controller or ControllerKind.CASCADE, None, None
+    try:
+        data = json.loads(args.gains.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"--gains {args.gains}: cannot read: {error}") from None
+    try:
+        kind, gains = gains_from_dict(data)
+    except ValueError as error:
+        raise ValueError(f"--gains {args.gains}: {error}") from None
+    if controller is not None and controller != kind:
+        raise ValueError(
+            f"--gains {args.gains} holds {kind.value} gains but --controller is {controller.value}"
+        )
+    if isinstance(gains, ControllerGains):
+        return kind, gains, None
+    return kind, None, gains
+
+
 def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
     args = build_parser().parse_args(argv)
+    controller, cascade_gains, law_gains = _controller_and_gains(args)
     lat, lon, alt = args.home
     return WorldConfig(
         vehicles=args.vehicles,
@@ -118,6 +162,9 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
         offboard_local_port_base=args.local_port_base,
         gcs_local_port_base=args.gcs_local_port_base,
         gcs_remote_port=args.gcs_port,
+        controller=controller,
+        law_gains=law_gains,
+        gains=cascade_gains or ControllerGains(),
     )
 
 

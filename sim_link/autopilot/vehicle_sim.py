@@ -1,4 +1,7 @@
-"""A simulated vehicle: the plant with the PX4-like controller in the loop, stepped in chunks."""
+"""A simulated vehicle: the plant with a flight-control law in the loop, stepped in chunks.
+
+The law is the PX4-like cascade unless ``controller`` selects another (``laws.ControllerKind``).
+"""
 
 from __future__ import annotations
 
@@ -8,13 +11,22 @@ from collections.abc import Sequence
 import numpy as np
 
 from sim_link.autopilot import controller as ctl
+from sim_link.autopilot import laws
+from sim_link.autopilot.laws import ControllerKind, LawGains
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import Load, QuadrotorParams, SlungLoad
 from sim_link.physics.plant import Plant, VehicleState
 
 
 class SimulatedVehicle:
-    """Plant + cascade controller. ``advance`` runs the fused compiled loop."""
+    """Plant + flight-control law (the cascade by default). ``advance`` runs the fused compiled
+    loop.
+
+    ``gains`` are the cascade's (also the limits, mixer and attitude/rate loops the other laws
+    fall back on); ``law_gains`` those of the selected law (its defaults when None). Every law
+    knows the mass it carries (the vehicle and any load, as PX4's hover thrust does) but models
+    the CoG at the body origin.
+    """
 
     def __init__(
         self,
@@ -25,17 +37,26 @@ class SimulatedVehicle:
         dt_s: float = 0.001,
         *,
         ground_z_ned_m: float | None = 0.0,
+        controller: ControllerKind | str = ControllerKind.CASCADE,
+        law_gains: LawGains | None = None,
     ) -> None:
         self.plant = Plant(params, load, cog_offset_m, dt_s, ground_z_ned_m=ground_z_ned_m)
         self.gains = gains or ctl.ControllerGains()
-        self.controller_params = ctl.pack_controller(params, self.gains)
+        self.controller = ControllerKind.parse(controller)
+        self.law_gains = law_gains or self.controller.default_gains()
         # Like setting PX4's hover thrust for the loaded vehicle: the model mass includes the load.
-        if isinstance(load, SlungLoad):
-            self.controller_params[ctl.C_MASS] = params.mass_kg + load.mass_kg
-        else:
-            self.controller_params[ctl.C_MASS] = self.plant.param_vector[dyn.P_MASS]
+        body_mass = float(self.plant.param_vector[dyn.P_MASS])
+        mass_model = params.mass_kg + load.mass_kg if isinstance(load, SlungLoad) else body_mass
+        self.controller_params = laws.pack_law(
+            self.controller,
+            params,
+            self.gains,
+            self.law_gains,
+            mass_model_kg=mass_model,
+            body_mass_kg=body_mass,
+        )
         self.decimation = max(1, round(1.0 / (self.gains.rate_hz * dt_s)))
-        self.controller_state = ctl.new_controller_state()
+        self.controller_state = laws.new_law_state()
         self.setpoint = ctl.new_setpoint(ctl.SetpointMode.MOTORS_OFF)
         self._step_index = 0
 
@@ -59,6 +80,19 @@ class SimulatedVehicle:
     def thrust_command_n(self) -> float:
         return float(self.controller_state[ctl.CS_THRUST_N])
 
+    @property
+    def cog_estimate_m(self) -> tuple[float, float, float] | None:
+        """The adaptive law's CoG estimate r_G hat (body FRD, m); None for the other laws."""
+        if self.controller != ControllerKind.ADAPTIVE_FL:
+            return None
+        return laws.cog_estimate(self.controller_state)
+
+    @property
+    def cog_offset_m(self) -> tuple[float, float, float]:
+        """The plant's true CoG (vehicle and any fixed load, body FRD, m)."""
+        cog = self.plant.param_vector[dyn.P_COG : dyn.P_COG + 3]
+        return (float(cog[0]), float(cog[1]), float(cog[2]))
+
     def reset(
         self, position_ned_m: Sequence[float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0
     ) -> None:
@@ -74,7 +108,7 @@ class SimulatedVehicle:
 
     def advance(self, n_steps: int) -> None:
         """Run ``n_steps`` plant steps with the current setpoint."""
-        self._step_index = ctl.run_closed_loop(
+        self._step_index = laws.run_closed_loop(
             self.plant.state_vector,
             self.plant.param_vector,
             self.controller_state,
@@ -88,6 +122,7 @@ class SimulatedVehicle:
         self.plant.t_s += n_steps * self.plant.dt_s
 
     def set_cog_offset(self, cog_offset_m: Sequence[float]) -> None:
+        """Move the vehicle's CoG in flight (a slipping battery); the controller is not told."""
         self.plant.set_cog_offset(cog_offset_m)
 
 
@@ -96,7 +131,8 @@ class BatchRollout:
 
     For planners and learners: ``fly(references)`` takes (batch, samples, NSP) setpoint vectors
     (see ``trajectory_setpoints``), holds each for ``sample_period_s`` and returns the log
-    (batch, samples, NLOG) of the state after each sample.
+    (batch, samples, NLOG) of the state after each sample. ``controller`` and ``law_gains`` pick
+    the flight-control law as for ``SimulatedVehicle``.
     """
 
     def __init__(
@@ -107,8 +143,14 @@ class BatchRollout:
         gains: ctl.ControllerGains | None = None,
         dt_s: float = 0.001,
         sample_period_s: float = 0.02,
+        *,
+        controller: ControllerKind | str = ControllerKind.CASCADE,
+        law_gains: LawGains | None = None,
     ) -> None:
-        self._template = SimulatedVehicle(params, load, cog_offset_m, gains, dt_s)
+        self._template = SimulatedVehicle(
+            params, load, cog_offset_m, gains, dt_s, controller=controller, law_gains=law_gains
+        )
+        self.controller = self._template.controller
         steps = sample_period_s / dt_s
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(
@@ -136,7 +178,7 @@ class BatchRollout:
         batch, samples, _ = references.shape
         x = self.initial_states(batch) if x0 is None else np.array(x0, dtype=float)
         log = np.empty((batch, samples, ctl.NLOG))
-        ctl.track_batch(
+        laws.track_batch(
             x,
             self._template.plant.param_vector[None, :],
             self._template.controller_params,

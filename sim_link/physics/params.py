@@ -6,6 +6,7 @@ field and the rule it broke, so a typo in a mission file or a script never reach
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -177,6 +178,14 @@ class SlungLoad:
 
 
 Load = FixedLoad | SlungLoad
+
+
+class LoadKind(enum.Enum):
+    """What a vehicle carries (``--load``)."""
+
+    NONE = "none"
+    FIXED = "fixed"
+    SLUNG = "slung"
 
 
 hummingbird = QuadrotorParams(
