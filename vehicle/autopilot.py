@@ -79,7 +79,6 @@ LOAD_FRESH_S = 0.1
 # Bounds on MAVSDK calls, s. MAVSDK's own: command 2.0 s (0.5 s x 4), param 3.0 s.
 COMMAND_TIMEOUT_S = 5.0
 PARAM_TIMEOUT_S = 5.0
-SETPOINT_TIMEOUT_S = 1.0
 GETTER_TIMEOUT_S = 1.0
 SHUTDOWN_STEP_TIMEOUT_S = 3.0
 
@@ -442,15 +441,14 @@ class AutopilotLink:
             self.state.setpoints_rejected += 1
             raise
         self._require_connected("send_trajectory_setpoint")
-        await self._call(
+        self._call_now(
             "send_trajectory_setpoint",
-            lambda: offboard.set_position_velocity_acceleration_ned(
+            lambda plugin: plugin.set_position_velocity_acceleration_ned(
                 PositionNedYaw(p[0], p[1], p[2], yaw_deg),
                 VelocityNedYaw(v[0], v[1], v[2], yaw_deg),
                 AccelerationNed(a[0], a[1], a[2]),
             ),
-            SETPOINT_TIMEOUT_S,
-            "check the setpoint values",
+            offboard,
         )
 
     async def send_attitude_setpoint(
@@ -469,11 +467,10 @@ class AutopilotLink:
             self.state.setpoints_rejected += 1
             raise
         self._require_connected("send_attitude_setpoint")
-        await self._call(
+        self._call_now(
             "send_attitude_setpoint",
-            lambda: offboard.set_attitude(Attitude(r, p, y, t)),
-            SETPOINT_TIMEOUT_S,
-            "check the setpoint values",
+            lambda plugin: plugin.set_attitude(Attitude(r, p, y, t)),
+            offboard,
         )
 
     # --- helpers ---------------------------------------------------------------------------
@@ -509,6 +506,24 @@ class AutopilotLink:
                 raise AutopilotError(f"{what} rejected by the autopilot: {name}; {hint}") from error
             advice = _LINK_HINT if name in _NO_ANSWER else hint
             raise AutopilotError(f"{what} failed: {name}; {advice}") from error
+        except RuntimeError as error:  # plugin destroyed under us
+            raise AutopilotError(f"{what} failed: the link was closed ({error})") from error
+
+    def _call_now(self, what: str, call: Callable[[Any], Any], offboard: OffboardAsync) -> None:
+        """A setpoint straight into MAVSDK's C library, on the event loop.
+
+        Setting an offboard setpoint only stores it and queues one MAVLink message, so it takes
+        microseconds; the asyncio wrapper's hop through a worker thread cost more than that, and
+        under CPU load it delayed the fixed-rate stream by tens of milliseconds. The binding's
+        blocking plugin sits behind the asyncio one (``_plugin``)."""
+        plugin = getattr(offboard, "_plugin", None)
+        if plugin is None:  # a binding without it: nothing sent is better than a guess
+            raise AutopilotError(f"{what}: this mavsdk binding has no blocking offboard plugin")
+        try:
+            call(plugin)
+        except OffboardError as error:
+            name = _result_name(error)
+            raise AutopilotError(f"{what} failed: {name}; check the setpoint values") from error
         except RuntimeError as error:  # plugin destroyed under us
             raise AutopilotError(f"{what} failed: the link was closed ({error})") from error
 

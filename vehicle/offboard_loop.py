@@ -179,8 +179,8 @@ class VehicleNode:
             await asyncio.sleep(max(0.0, delay))
 
     async def _telemetry_loop(self, stop: asyncio.Event) -> None:
-        """Publish as soon as a sample is complete, at most at ``telemetry_rate_hz``, and at
-        that rate anyway when samples stop (so the ground station still sees the vehicle).
+        """Publish as soon as a sample is complete, at most at ``telemetry_rate_hz``, and every
+        three periods anyway when samples stop (so the ground station still sees the vehicle).
 
         A sample is complete when a new position has arrived and, while a load stream is
         live, the load message of the same instant too (the plant sends both in one tick, in
@@ -193,7 +193,9 @@ class VehicleNode:
         self.autopilot.on_load_sample = load_new.set
         last = -math.inf
         while not stop.is_set():
-            deadline = time.monotonic() + period
+            # Republishing a stale sample counts as latency at the ground; only do it when the
+            # stream has really stopped (three periods), not for a late sample.
+            deadline = time.monotonic() + 3.0 * period
             while not stop.is_set():
                 load = self.autopilot.state.load
                 load_live = (
