@@ -9,89 +9,17 @@ telemetry drops (sequence gaps), and the setpoint period as the plant receives i
 from __future__ import annotations
 
 import ast
-import contextlib
-import os
-import random
-import signal
-import socket
-import subprocess
-import sys
+import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from groundstation.link import FleetLink, GroundZenohSettings, TelemetryRecord
+from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn
 from vehicle.interface import Command, CommandKind, Keys, VehicleMode
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_udp_block(count: int) -> int:
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 32000 - count)
-        sockets = []
-        try:
-            for port in range(base, base + count):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                sockets.append(sock)
-                sock.bind(("0.0.0.0", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for sock in sockets:
-                sock.close()
-    raise RuntimeError("no free block of UDP ports in 20000-32000")
-
-
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-@dataclass
-class _Process:
-    name: str
-    popen: subprocess.Popen[str]
-    lines: list[str] = field(default_factory=list)
-
-    def pump(self) -> None:
-        assert self.popen.stderr is not None
-        for line in self.popen.stderr:
-            self.lines.append(line.rstrip("\n"))
-
-    def stop(self, timeout_s: float = 15.0) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.popen.pid, signal.SIGKILL)
-                self.popen.wait()
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(self.popen.pid, signal.SIGKILL)
-
-
-def _spawn(name: str, args: list[str]) -> _Process:
-    popen = subprocess.Popen(
-        [sys.executable, *args],
-        cwd=REPO_ROOT,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    process = _Process(name, popen)
-    threading.Thread(target=process.pump, daemon=True).start()
-    return process
 
 
 def _wait(predicate: Any, timeout_s: float, what: str) -> None:
@@ -108,10 +36,11 @@ def bench_link(
 ) -> dict[str, Any]:
     if not 1 <= vehicles <= 16:
         raise ValueError(f"vehicles must be 1..16, got {vehicles}")
-    base = _free_udp_block(3 * vehicles + 1)
+    base = free_udp_block(3 * vehicles + 1)
     remote, local, gcs_local, gcs = base, base + vehicles, base + 2 * vehicles, base + 3 * vehicles
-    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
-    processes: list[_Process] = []
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    processes: list[Child] = []
+    logs = Path(tempfile.mkdtemp(prefix="loadlift-bench-link-"))
     latencies: dict[int, list[float]] = {i: [] for i in range(1, vehicles + 1)}
     sequences: dict[int, list[int]] = {i: [] for i in range(1, vehicles + 1)}
     measuring = threading.Event()
@@ -130,7 +59,7 @@ def bench_link(
         keep_history=False,
     )
     try:
-        sim = _spawn(
+        sim = spawn(
             "sim_link",
             [
                 "-m",
@@ -146,11 +75,12 @@ def bench_link(
                 "--gcs-port",
                 str(gcs),
             ],
+            logs,
         )
         processes.append(sim)
         for i in range(vehicles):
             processes.append(
-                _spawn(
+                spawn(
                     f"vehicle {i + 1}",
                     [
                         "-m",
@@ -166,6 +96,7 @@ def bench_link(
                         "--telemetry-rate-hz",
                         str(rate_hz),
                     ],
+                    logs,
                 )
             )
         ids = list(range(1, vehicles + 1))
@@ -191,7 +122,8 @@ def bench_link(
         link.close()
         for process in reversed(processes):
             process.stop()
-    sim_stats = _sim_stats(processes[0].lines)
+    sim_log = processes[0].log_path
+    sim_stats = _sim_stats(sim_log.read_text().splitlines() if sim_log else [])
     all_latencies_ms = np.concatenate([np.array(v) for v in latencies.values()]) * 1000.0
     received = sum(len(s) for s in sequences.values())
     expected = sum(max(s) - min(s) + 1 for s in sequences.values() if s)

@@ -8,24 +8,18 @@ children's logs go to ``<logs>/<name>.log``; their tails are shown when somethin
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
-import random
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from groundstation.mission import Mission, MissionError, load_mission
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
+from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn
 
 
 @dataclass(frozen=True)
@@ -38,93 +32,6 @@ class SitlConfig:
     json_output: bool = False
     logs_dir: Path | None = None
     timeout_s: float = 600.0
-
-
-@dataclass
-class Child:
-    name: str
-    popen: subprocess.Popen[str]
-    log_path: Path | None
-    log_file: IO[str] | None
-
-    def tail(self, lines: int = 12) -> str:
-        if self.log_path is None or not self.log_path.exists():
-            return ""
-        text = self.log_path.read_text(errors="replace").splitlines()
-        return "\n".join(f"    {line}" for line in text[-lines:])
-
-    def stop(self, timeout_s: float = 15.0) -> None:
-        if self.popen.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(self.popen.pid, signal.SIGKILL)
-                self.popen.wait()
-        # Anything the child left in its process group goes too.
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.popen.pid, signal.SIGKILL)
-        if self.log_file is not None:
-            self.log_file.close()
-
-
-def _free_udp_block(count: int) -> int:
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 32000 - count)
-        sockets: list[socket.socket] = []
-        try:
-            for port in range(base, base + count):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                sockets.append(sock)
-                sock.bind(("0.0.0.0", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for sock in sockets:
-                sock.close()
-    raise RuntimeError("no free block of UDP ports in 20000-32000")
-
-
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _spawn(name: str, args: list[str], logs: Path, *, to_terminal: bool = False) -> Child:
-    """Start a child in its own session (Ctrl-C reaches only the launcher, which stops the
-    children in order). Its output goes to ``logs/<name>.log``; a ``to_terminal`` child (the
-    ground station) keeps the terminal's stderr for its progress line and hands its stdout
-    (the JSON summary) to the launcher."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    if to_terminal:
-        popen = subprocess.Popen(
-            [sys.executable, *args],
-            cwd=REPO_ROOT,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        return Child(name, popen, None, None)
-    log_path = logs / f"{name.replace(' ', '_')}.log"
-    log_file = log_path.open("w")
-    popen = subprocess.Popen(
-        [sys.executable, *args],
-        cwd=REPO_ROOT,
-        env=env,
-        stdin=subprocess.DEVNULL,
-        stdout=log_file,
-        stderr=log_file,
-        text=True,
-        start_new_session=True,
-    )
-    return Child(name, popen, log_path, log_file)
 
 
 def _vehicle_limit_args(mission: Mission) -> list[str]:
@@ -166,8 +73,8 @@ def run_sitl(config: SitlConfig) -> int:
     vehicles = len(mission.vehicles)
     logs = config.logs_dir or Path(tempfile.mkdtemp(prefix="loadlift-sitl-"))
     logs.mkdir(parents=True, exist_ok=True)
-    base = _free_udp_block(3 * vehicles + 1)
-    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    base = free_udp_block(3 * vehicles + 1)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     children: list[Child] = []
     summary: dict[str, Any] = {"ok": False, "mission": mission.name}
     interrupted = False
@@ -178,7 +85,7 @@ def run_sitl(config: SitlConfig) -> int:
     previous = signal.signal(signal.SIGTERM, on_signal)
     try:
         children.append(
-            _spawn(
+            spawn(
                 "sim_link",
                 [
                     "-m",
@@ -207,7 +114,7 @@ def run_sitl(config: SitlConfig) -> int:
         )
         for index, spec in enumerate(mission.vehicles):
             children.append(
-                _spawn(
+                spawn(
                     f"vehicle {spec.id}",
                     [
                         "-m",
@@ -238,7 +145,7 @@ def run_sitl(config: SitlConfig) -> int:
             station_args += ["--vehicles", str(config.vehicles)]
         if config.record_path is not None:
             station_args += ["--record", str(config.record_path)]
-        station = _spawn("groundstation", station_args, logs, to_terminal=True)
+        station = spawn("groundstation", station_args, logs, to_terminal=True)
         children.append(station)
         deadline = time.monotonic() + config.timeout_s
         while station.popen.poll() is None:

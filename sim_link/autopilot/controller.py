@@ -497,6 +497,29 @@ NLOG = 17
 
 
 @njit(cache=True)
+def write_log_row(
+    x: np.ndarray, p: np.ndarray, row: np.ndarray, pos: np.ndarray, vel: np.ndarray
+) -> None:
+    """One tracking-log row (LOG_* columns) from the state; ``pos``, ``vel`` are scratch."""
+    for i in range(3):
+        row[LOG_POS + i] = x[dyn.PX + i]
+        row[LOG_VEL + i] = x[dyn.VX + i]
+    row[LOG_LOAD_ANGLES] = x[dyn.LOAD_PHI]
+    row[LOG_LOAD_ANGLES + 1] = x[dyn.LOAD_THETA]
+    row[LOG_LOAD_RATES] = x[dyn.LOAD_DPHI]
+    row[LOG_LOAD_RATES + 1] = x[dyn.LOAD_DTHETA]
+    if p[dyn.P_LOAD_MASS] > 0.0:
+        dyn.load_kinematics(x, p, pos, vel)
+    else:
+        for i in range(3):
+            pos[i] = x[dyn.PX + i]
+    for i in range(3):
+        row[LOG_LOAD_POS + i] = pos[i]
+    for i in range(4):
+        row[LOG_QUAT + i] = x[dyn.QW + i]
+
+
+@njit(cache=True)
 def _track_one(
     x: np.ndarray,
     p: np.ndarray,
@@ -515,22 +538,7 @@ def _track_one(
     step = 0
     for k in range(references.shape[0]):
         step = run_closed_loop(x, p, cs, c, references[k], steps_per_sample, dt, decimation, step)
-        for i in range(3):
-            log[k, LOG_POS + i] = x[dyn.PX + i]
-            log[k, LOG_VEL + i] = x[dyn.VX + i]
-        log[k, LOG_LOAD_ANGLES] = x[dyn.LOAD_PHI]
-        log[k, LOG_LOAD_ANGLES + 1] = x[dyn.LOAD_THETA]
-        log[k, LOG_LOAD_RATES] = x[dyn.LOAD_DPHI]
-        log[k, LOG_LOAD_RATES + 1] = x[dyn.LOAD_DTHETA]
-        if p[dyn.P_LOAD_MASS] > 0.0:
-            dyn.load_kinematics(x, p, pos, vel)
-        else:
-            for i in range(3):
-                pos[i] = x[dyn.PX + i]
-        for i in range(3):
-            log[k, LOG_LOAD_POS + i] = pos[i]
-        for i in range(4):
-            log[k, LOG_QUAT + i] = x[dyn.QW + i]
+        write_log_row(x, p, log[k], pos, vel)
 
 
 @njit(cache=True, parallel=True)

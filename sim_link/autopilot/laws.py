@@ -232,22 +232,7 @@ def _track_one(
     step = 0
     for k in range(references.shape[0]):
         step = run_closed_loop(x, p, cs, c, references[k], steps_per_sample, dt, decimation, step)
-        for i in range(3):
-            log[k, ctl.LOG_POS + i] = x[dyn.PX + i]
-            log[k, ctl.LOG_VEL + i] = x[dyn.VX + i]
-        log[k, ctl.LOG_LOAD_ANGLES] = x[dyn.LOAD_PHI]
-        log[k, ctl.LOG_LOAD_ANGLES + 1] = x[dyn.LOAD_THETA]
-        log[k, ctl.LOG_LOAD_RATES] = x[dyn.LOAD_DPHI]
-        log[k, ctl.LOG_LOAD_RATES + 1] = x[dyn.LOAD_DTHETA]
-        if p[dyn.P_LOAD_MASS] > 0.0:
-            dyn.load_kinematics(x, p, pos, vel)
-        else:
-            for i in range(3):
-                pos[i] = x[dyn.PX + i]
-        for i in range(3):
-            log[k, ctl.LOG_LOAD_POS + i] = pos[i]
-        for i in range(4):
-            log[k, ctl.LOG_QUAT + i] = x[dyn.QW + i]
+        ctl.write_log_row(x, p, log[k], pos, vel)
 
 
 @njit(cache=True, parallel=True)
