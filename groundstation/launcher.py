@@ -100,6 +100,8 @@ def run_sitl(config: SitlConfig) -> int:
                     str(mission.plant.load_mass_kg),
                     "--cable-length-m",
                     str(mission.plant.cable_length_m),
+                    "--controller",
+                    mission.plant.controller,
                     "--offboard-port-base",
                     str(base),
                     "--local-port-base",

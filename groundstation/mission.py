@@ -15,6 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from sim_link.autopilot.laws import ControllerKind
 from sim_link.physics.params import FixedLoad, SlungLoad
 from vehicle.interface import Limits
 
@@ -32,6 +33,7 @@ class PlantSpec:
     load: str = "slung"
     load_mass_kg: float = 0.1
     cable_length_m: float = 0.6
+    controller: str = "cascade"  # sim_link's flight-control law (`loadlift sitl`)
 
     def make_load(self) -> SlungLoad | FixedLoad | None:
         """The load as the planners model it (and sim_link simulates it)."""
@@ -133,7 +135,14 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     description = str(data.get("description", ""))
 
     plant_table = reader.table(data, "plant", required=False)
-    reader.keys(plant_table, "plant", {"load", "load_mass_kg", "cable_length_m"})
+    reader.keys(plant_table, "plant", {"load", "load_mass_kg", "cable_length_m", "controller"})
+    controller = plant_table.get("controller", "cascade")
+    controllers = [kind.value for kind in ControllerKind]
+    if controller not in controllers:
+        raise MissionError(
+            f"{source}: plant.controller: must be one of {', '.join(controllers)}, "
+            f"got {controller!r}"
+        )
     load = plant_table.get("load", "slung")
     if load not in LOAD_KINDS:
         raise MissionError(
@@ -143,6 +152,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
         load=load,
         load_mass_kg=reader.number(plant_table, "plant.load_mass_kg", 0.1, low=1e-3, high=5.0),
         cable_length_m=reader.number(plant_table, "plant.cable_length_m", 0.6, low=0.05, high=5.0),
+        controller=controller,
     )
 
     t = reader.table(data, "trajectory")

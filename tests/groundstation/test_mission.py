@@ -76,6 +76,11 @@ def test_shipped_missions_load() -> None:
             "min_ned_m must be <",
         ),
         ("name = 'x'\n[trajectory\n", "", "not valid TOML"),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[plant]\ncontroller = 'pid'\n",
+            "plant.controller",
+            "cascade, lead-lag, fl, adaptive-fl",
+        ),
     ],
 )
 def test_bad_missions_name_file_field_and_rule(
