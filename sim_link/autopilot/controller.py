@@ -5,8 +5,8 @@ The gains are SI (accelerations per unit error), not PX4's normalized units; the
 PX4's default values where the two agree in meaning (MPC_XY_P, MPC_XY_VEL_*_ACC, MPC_Z_*,
 MC_*_P, MPC_TILTMAX_AIR). Setpoints use PX4's NaN convention: a NaN field is not controlled.
 
-The compiled kernels fuse the controller with the plant (``run_closed_loop``) so a simulated
-second costs microseconds; ``track_batch`` runs many independent closed loops in parallel for
+``sim_link.autopilot.laws`` fuses this law (or another) with the plant in compiled loops, so a
+simulated second costs microseconds, and runs many independent closed loops in parallel for
 planners and learners.
 """
 
@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields
 from enum import IntEnum
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import QuadrotorParams
@@ -462,30 +462,6 @@ def controller_update(
     _mix(c, thrust, torque, wcmd)
 
 
-@njit(cache=True)
-def run_closed_loop(
-    x: np.ndarray,
-    p: np.ndarray,
-    cs: np.ndarray,
-    c: np.ndarray,
-    sp: np.ndarray,
-    n_steps: int,
-    dt: float,
-    decimation: int,
-    step_index: int,
-) -> int:
-    """Advance plant and controller ``n_steps`` plant steps; the controller runs every
-    ``decimation`` steps. Returns the new global step index (keeps the controller phase)."""
-    wcmd = np.empty(4)
-    for k in range(n_steps):
-        if (step_index + k) % decimation == 0:
-            controller_update(x, cs, c, sp, dt * decimation)
-        for i in range(4):
-            wcmd[i] = cs[CS_WCMD + i]
-        dyn.rk4_step(x, p, dyn.INPUT_MOTORS, wcmd, dt)
-    return step_index + n_steps
-
-
 # Columns of a tracking log row.
 LOG_POS = 0
 LOG_VEL = 3
@@ -517,48 +493,3 @@ def write_log_row(
         row[LOG_LOAD_POS + i] = pos[i]
     for i in range(4):
         row[LOG_QUAT + i] = x[dyn.QW + i]
-
-
-@njit(cache=True)
-def _track_one(
-    x: np.ndarray,
-    p: np.ndarray,
-    c: np.ndarray,
-    references: np.ndarray,
-    steps_per_sample: int,
-    dt: float,
-    decimation: int,
-    log: np.ndarray,
-) -> None:
-    # Own function so each parallel rollout allocates its own work arrays (prange may hoist
-    # allocations written in its body and share them between threads).
-    cs = np.zeros(NCS)
-    pos = np.empty(3)
-    vel = np.empty(3)
-    step = 0
-    for k in range(references.shape[0]):
-        step = run_closed_loop(x, p, cs, c, references[k], steps_per_sample, dt, decimation, step)
-        write_log_row(x, p, log[k], pos, vel)
-
-
-@njit(cache=True, parallel=True)
-def track_batch(
-    x0: np.ndarray,
-    p: np.ndarray,
-    c: np.ndarray,
-    references: np.ndarray,
-    steps_per_sample: int,
-    dt: float,
-    decimation: int,
-    log: np.ndarray,
-) -> None:
-    """Fly ``references[b, k]`` (setpoint vectors) on independent copies of the plant.
-
-    ``x0`` is (batch, NX) and is advanced in place; each reference sample is held for
-    ``steps_per_sample`` plant steps and the state after it goes to ``log[b, k]`` (NLOG
-    columns). ``p`` is (1, NP) shared by all rollouts or (batch, NP), one per rollout.
-    """
-    batch = x0.shape[0]
-    stride = 0 if p.shape[0] == 1 else 1
-    for b in prange(batch):
-        _track_one(x0[b], p[b * stride], c, references[b], steps_per_sample, dt, decimation, log[b])

@@ -11,8 +11,7 @@
 Every law has the contract of ``controller.controller_update``: read the state ``x`` and the
 setpoint ``sp``, update the controller state ``cs``, write four rotor speed commands into
 ``cs[CS_WCMD:CS_WCMD+4]``. The law is chosen by the parameter vector (``L_KIND``), so
-``run_closed_loop`` and ``track_batch`` here fly any of them; the ones in ``controller`` stay the
-cascade-only kernels.
+``run_closed_loop`` and ``track_batch`` here fly any of them.
 """
 
 from __future__ import annotations
@@ -203,8 +202,8 @@ def run_closed_loop(
     decimation: int,
     step_index: int,
 ) -> int:
-    """``controller.run_closed_loop`` for any law: ``n_steps`` plant steps, the controller every
-    ``decimation`` steps; returns the new global step index."""
+    """Advance plant and law ``n_steps`` plant steps; the law runs every ``decimation`` steps.
+    Returns the new global step index (keeps the controller phase)."""
     wcmd = np.empty(4)
     for k in range(n_steps):
         if (step_index + k) % decimation == 0:
@@ -226,6 +225,8 @@ def _track_one(
     decimation: int,
     log: np.ndarray,
 ) -> None:
+    # Own function so each parallel rollout allocates its own work arrays (prange may hoist
+    # allocations written in its body and share them between threads).
     cs = np.zeros(NCS_LAW)
     pos = np.empty(3)
     vel = np.empty(3)
@@ -246,7 +247,10 @@ def track_batch(
     decimation: int,
     log: np.ndarray,
 ) -> None:
-    """``controller.track_batch`` for any law (``c`` from ``pack_law``)."""
+    """Fly ``references[b, k]`` (setpoint vectors) on independent copies of the plant, in
+    parallel. ``x0`` (batch, NX) is advanced in place; each sample is held for
+    ``steps_per_sample`` plant steps and the state after it goes to ``log[b, k]`` (LOG_*
+    columns of ``controller``). ``p`` is (1, NP) shared or (batch, NP); ``c`` from ``pack_law``."""
     batch = x0.shape[0]
     stride = 0 if p.shape[0] == 1 else 1
     for b in prange(batch):
