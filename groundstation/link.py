@@ -209,13 +209,3 @@ class FleetLink:
             except MessageError as error:
                 return CommandReply(False, f"malformed reply: {error}", "")
         return CommandReply(False, f"no reply from vehicle {vehicle_id} within {timeout_s} s", "")
-
-    def wait_for(
-        self, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.02
-    ) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(poll_s)
-        return predicate()

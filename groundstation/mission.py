@@ -77,10 +77,6 @@ class Mission:
     limits: Limits
     obstacles: tuple[Obstacle, ...] = field(default=())
 
-    @property
-    def move_duration_s(self) -> float:
-        return self.trajectory.segment_duration_s * len(self.trajectory.waypoints_ned_m)
-
 
 def shipped_missions() -> list[str]:
     folder = resources.files("groundstation.config") / "missions"

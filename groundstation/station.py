@@ -40,10 +40,8 @@ def main(config: StationConfig) -> dict[str, Any]:
     """Fly the mission; returns (and prints) the summary."""
     console = Console(stderr=True)
     sink = _open_sink(config, console)
-    stop = threading.Event()
 
     def interrupted(signum: int, _frame: object) -> None:
-        stop.set()
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, interrupted)

@@ -312,16 +312,9 @@ def update(
         ref[1] = tilt[1]
         cs[ctl.CS_PRIMED] = 1.0
     else:
-        qs = np.empty(4)
-        for i in range(4):
-            qs[i] = sp[ctl.SP_QUAT + i]
-        nq = math.sqrt(qs[0] ** 2 + qs[1] ** 2 + qs[2] ** 2 + qs[3] ** 2)
-        for i in range(4):
-            qs[i] /= nq
-        lc.euler_zyx(qs, ref)
+        thrust = lc.attitude_setpoint_reference(sp, c, ref)
         if math.isfinite(sp[ctl.SP_YAW_RATE]):
             yaw_rate_ff = sp[ctl.SP_YAW_RATE]
-        thrust = min(max(sp[ctl.SP_THRUST], 0.0), 1.0) * c[ctl.C_THRUST_MAX]
         cs[ctl.CS_YAW_HOLD_VALID] = 0.0
     for i in range(3):
         cs[lc.LS_ATT_REF + i] = ref[i]

@@ -128,3 +128,17 @@ def attitude_from_acceleration(
     # Body z = -f/|f| = Rz(yaw) [sin(pitch) cos(roll), -sin(roll), cos(pitch) cos(roll)].
     out[0] = math.asin(min(1.0, max(-1.0, fc1 / norm)))
     out[1] = math.atan2(-fc0, -f2)
+
+
+@njit(cache=True)
+def attitude_setpoint_reference(sp: np.ndarray, c: np.ndarray, ref: np.ndarray) -> float:
+    """ATTITUDE/RATES-style setpoint for the Euler-angle laws: ``ref[:3]`` = (roll, pitch, yaw)
+    of the setpoint quaternion (normalized here); returns the collective thrust [N]."""
+    qs = np.empty(4)
+    for i in range(4):
+        qs[i] = sp[ctl.SP_QUAT + i]
+    nq = math.sqrt(qs[0] ** 2 + qs[1] ** 2 + qs[2] ** 2 + qs[3] ** 2)
+    for i in range(4):
+        qs[i] /= nq
+    euler_zyx(qs, ref)
+    return min(max(sp[ctl.SP_THRUST], 0.0), 1.0) * c[ctl.C_THRUST_MAX]

@@ -184,14 +184,7 @@ def update(x: np.ndarray, cs: np.ndarray, c: np.ndarray, sp: np.ndarray, dt: flo
         thrust = c[ctl.C_MASS] * (g - acc[2])
         cs[ctl.CS_PRIMED] = 1.0
     else:
-        qs = np.empty(4)
-        for i in range(4):
-            qs[i] = sp[ctl.SP_QUAT + i]
-        nq = math.sqrt(qs[0] ** 2 + qs[1] ** 2 + qs[2] ** 2 + qs[3] ** 2)
-        for i in range(4):
-            qs[i] /= nq
-        lc.euler_zyx(qs, ref)
-        thrust = min(max(sp[ctl.SP_THRUST], 0.0), 1.0) * c[ctl.C_THRUST_MAX]
+        thrust = lc.attitude_setpoint_reference(sp, c, ref)
         cs[ctl.CS_YAW_HOLD_VALID] = 0.0
         for i in range(3):
             cs[lc.LS_LL_ON + i] = 0.0

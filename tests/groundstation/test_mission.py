@@ -16,7 +16,7 @@ def test_shipped_missions_load() -> None:
     mission = load_mission("default")
     assert mission.trajectory.altitude_m == 1.5
     assert mission.trajectory.waypoints_ned_m == ((2.0, 0.0, 0.0),)
-    assert mission.move_duration_s == 4.0
+    assert mission.trajectory.segment_duration_s == 4.0
     assert [v.id for v in load_mission("default", vehicles=3).vehicles] == [1, 2, 3]
 
 
