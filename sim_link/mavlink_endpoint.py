@@ -14,10 +14,12 @@ DEBUG_VECT named "COG_EST" (x, y, z = r_G hat, body FRD, m; time_usec = time sin
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import socket
 import struct
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -250,6 +252,7 @@ class VehicleEndpoint:
         ]
         # Wall-clock arrival of every accepted offboard setpoint, for the link benchmark.
         self.setpoint_arrivals_s: deque[float] = deque(maxlen=200_000)
+        self._arrival_unix_s = math.nan  # kernel receive time of the datagram being handled
         self._battery_used_mah = 0.0
         self._last_energy_t = 0.0
         self._last_warning_s: dict[str, float] = {}
@@ -268,12 +271,13 @@ class VehicleEndpoint:
         link = next(link for link in self.links if link.sock is sock)
         while True:
             try:
-                data, address = sock.recvfrom(65535)
+                data, ancillary, _flags, address = sock.recvmsg(65535, _ANCILLARY_BYTES)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 link.stats.bad_packets += 1
                 return
+            self._arrival_unix_s = _kernel_arrival_unix_s(ancillary)
             self._handle_datagram(link, data, address, t_s)
 
     def _handle_datagram(
@@ -612,7 +616,12 @@ class VehicleEndpoint:
         self._accept_setpoint(sp, t_s)
 
     def _accept_setpoint(self, sp: np.ndarray, t_s: float) -> None:
-        self.setpoint_arrivals_s.append(self._wall_clock())
+        # The kernel's receive stamp: when the setpoint reached the plant, not when the world
+        # loop got round to it after a tick (that delay is the plant's, not the sender's).
+        kernel_stamp = self._arrival_unix_s if self._wall_clock is time.time else math.nan
+        self.setpoint_arrivals_s.append(
+            kernel_stamp if math.isfinite(kernel_stamp) else self._wall_clock()
+        )
         self.autopilot.offboard_setpoint(sp, t_s)
 
     def setpoint_timing(self) -> dict[str, float | int]:
@@ -996,6 +1005,21 @@ def _euler(q: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+# Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS): a struct timespec of the receive time per
+# datagram. Python's socket module does not name it.
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def _kernel_arrival_unix_s(ancillary: list[tuple[int, int, bytes]]) -> float:
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+            return seconds + nanoseconds * 1e-9
+    return math.nan
+
+
 def _udp_socket(host: str, port: int) -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     # No SO_REUSEADDR: on UDP it would let a second sim_link bind the same port silently.
@@ -1007,5 +1031,8 @@ def _udp_socket(host: str, port: int) -> socket.socket:
             f"cannot bind UDP {host}:{port} ({error.strerror}); is another sim_link or PX4 SITL "
             "instance running? Stop it or choose other ports."
         ) from error
+    if sys.platform == "linux":
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
     sock.setblocking(False)
     return sock

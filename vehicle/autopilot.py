@@ -7,8 +7,10 @@ wants them; world NED, body FRD, quaternions (w, x, y, z) rotating FRD to NED.
 
 Behaviour worth knowing (see ``notes/mavsdk_px4_contract.md``):
 
-- ``state`` is kept current by one background task per MAVSDK stream. MAVSDK streams do not
-  replay the last value, so cached getters fill ``state`` once at start-up.
+- ``state`` is kept current by MAVSDK's streams: the sample streams (position, attitude,
+  rates, load) on MAVSDK's callback thread, the low-rate ones by a task each on the event
+  loop. MAVSDK streams do not replay the last value, so cached getters fill ``state`` once at
+  start-up.
 - MAVSDK keeps the ``System`` across a link loss and reports it through
   ``is_connected_state`` (no HEARTBEAT for 3 s -> disconnected). On a loss ``offboard_active``
   drops to False and MAVSDK's 20 Hz setpoint re-streaming is stopped; when the link comes back
@@ -198,8 +200,9 @@ class AutopilotLink:
         self.discovery_timeout_s = float(discovery_timeout_s)
         self.telemetry_rate_hz = float(telemetry_rate_hz)
         self.state = AutopilotState()
-        # Called on the event loop after each position sample (the vehicle publishes telemetry
-        # from it, so the telemetry is as fresh as the autopilot's stream).
+        # Called after each position / load sample on MAVSDK's callback thread (the vehicle
+        # publishes telemetry from them, so it is as fresh as the autopilot's stream); they
+        # must be quick and thread-safe.
         self.on_position_sample: Callable[[], None] | None = None
         self.on_load_sample: Callable[[], None] | None = None
         self._sdk: Mavsdk | None = None
@@ -210,6 +213,8 @@ class AutopilotLink:
         self._direct: MavlinkDirectAsync | None = None
         self._system_id = 0
         self._tasks: list[asyncio.Task[None]] = []
+        self._sdk_subscriptions: list[tuple[Callable[[Any], None], Any]] = []
+        self._count_lock = threading.Lock()
         self._aux_tasks: dict[str, asyncio.Task[None]] = {}  # at most one per purpose
         self._connected_event = asyncio.Event()
         self._offboard_active = False
@@ -284,6 +289,7 @@ class AutopilotLink:
             with contextlib.suppress(AutopilotError, ValueError):
                 await asyncio.wait_for(self.stop_offboard(), SHUTDOWN_STEP_TIMEOUT_S)
         self._offboard_active = False
+        self._end_sdk_subscriptions()
         tasks = [*self._tasks, *self._aux_tasks.values()]
         self._tasks.clear()
         self._aux_tasks.clear()
@@ -594,27 +600,61 @@ class AutopilotLink:
     def _start_streams(self) -> None:
         tel, system, direct = self._telemetry, self._system, self._direct
         assert tel is not None and system is not None and direct is not None
+        # Low-rate streams go through MAVSDK's asyncio queues: their handlers touch asyncio
+        # objects (the connection event, offboard bookkeeping).
         streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
             ("connection", system.is_connected_state, self._set_connected),
-            ("position_velocity_ned", tel.subscribe_position_velocity_ned, self._on_position),
-            ("attitude_quaternion", tel.subscribe_attitude_quaternion, self._on_quaternion),
-            (
-                "angular_velocity",
-                tel.subscribe_attitude_angular_velocity_body,
-                self._on_angular_velocity,
-            ),
             ("armed", tel.subscribe_armed, self._on_armed),
             ("flight_mode", tel.subscribe_flight_mode, self._on_flight_mode),
             ("landed_state", tel.subscribe_landed_state, self._on_landed_state),
             ("battery", tel.subscribe_battery, self._on_battery),
             ("health", tel.subscribe_health, self._on_health),
-            ("load", lambda: direct.subscribe_message(LOAD_MESSAGE), self._on_load_message),
         ]
         loop = asyncio.get_running_loop()
         for name, subscribe, handler in streams:
             self._tasks.append(
                 loop.create_task(self._consume(name, subscribe, handler), name=f"autopilot-{name}")
             )
+        # The sample streams (50 Hz and more) are handled on MAVSDK's callback thread: one
+        # thread hop and no event-loop wake-up per message, which is most of the telemetry
+        # latency on a busy machine. Their handlers only assign plain values.
+        telemetry_plugin, direct_plugin = tel._plugin, direct._plugin
+        for name, handler in (
+            ("position_velocity_ned", self._on_position),
+            ("attitude_quaternion", self._on_quaternion),
+            ("attitude_angular_velocity_body", self._on_angular_velocity),
+        ):
+            handle = getattr(telemetry_plugin, f"subscribe_{name}")(
+                self._on_sdk_thread(name, handler)
+            )
+            self._sdk_subscriptions.append(
+                (getattr(telemetry_plugin, f"unsubscribe_{name}"), handle)
+            )
+        handle = direct_plugin.subscribe_message(
+            LOAD_MESSAGE, self._on_sdk_thread("load", self._on_load_message)
+        )
+        self._sdk_subscriptions.append((direct_plugin.unsubscribe_message, handle))
+
+    def _on_sdk_thread(
+        self, name: str, handler: Callable[[Any], None]
+    ) -> Callable[[Any, Any], None]:
+        def callback(item: Any, _user_data: Any) -> None:
+            if self._closing:
+                return
+            with self._count_lock:
+                self.state.messages_received += 1
+            try:
+                handler(item)
+            except Exception:
+                log.exception("autopilot %s: bad update %r dropped", name, item)
+
+        return callback
+
+    def _end_sdk_subscriptions(self) -> None:
+        subscriptions, self._sdk_subscriptions = self._sdk_subscriptions, []
+        for unsubscribe, handle in subscriptions:
+            with contextlib.suppress(Exception):
+                unsubscribe(handle)
 
     async def _consume(
         self,
@@ -626,7 +666,8 @@ class AutopilotLink:
         try:
             async for item in stream:
                 if name != "connection":
-                    self.state.messages_received += 1
+                    with self._count_lock:
+                        self.state.messages_received += 1
                 try:
                     handler(item)
                 except Exception:
@@ -639,7 +680,7 @@ class AutopilotLink:
             with contextlib.suppress(Exception):
                 await stream.aclose()  # type: ignore[attr-defined]
 
-    # --- stream handlers (run on the event loop) -------------------------------------------
+    # --- stream handlers (sample streams on MAVSDK's callback thread, the rest on the loop) --
 
     def _on_position(self, pv: Any) -> None:
         s = self.state

@@ -124,6 +124,10 @@ class VehicleNode:
         self._tasks: set[asyncio.Task[None]] = set()
         self._seq = 0
         self._start_monotonic = time.monotonic()
+        self._telemetry_lock = threading.Lock()
+        self._position_new = False
+        self._load_new = False
+        self._last_telemetry_monotonic = -math.inf
 
     # --- modes -----------------------------------------------------------------------------
 
@@ -178,45 +182,57 @@ class VehicleNode:
                 next_tick = time.monotonic()  # overran: do not burst to catch up
             await asyncio.sleep(max(0.0, delay))
 
-    async def _telemetry_loop(self, stop: asyncio.Event) -> None:
-        """Publish as soon as a sample is complete, at most at ``telemetry_rate_hz``, and every
-        three periods anyway when samples stop (so the ground station still sees the vehicle).
+    # Telemetry is published from the autopilot's sample callbacks (MAVSDK's thread) as soon as
+    # a sample is complete, at most at ``telemetry_rate_hz``; a loop task republishes every
+    # three periods when samples stop, so the ground station still sees the vehicle.
 
-        A sample is complete when a new position has arrived and, while a load stream is
+    def _on_position_sample(self) -> None:
+        with self._telemetry_lock:
+            self._position_new = True
+            self._publish_if_complete()
+
+    def _on_load_sample(self) -> None:
+        with self._telemetry_lock:
+            self._load_new = True
+            self._publish_if_complete()
+
+    def _publish_if_complete(self) -> None:
+        """A sample is complete when a new position has arrived and, while a load stream is
         live, the load message of the same instant too (the plant sends both in one tick, in
-        either order through MAVSDK); its stamp is then the plant's sample time.
-        """
+        either order); its stamp is then the plant's sample time. Caller holds the lock."""
+        if not self._position_new:
+            return
+        load = self.autopilot.state.load
+        load_live = load is not None and time.monotonic() - load.received_monotonic_s < LOAD_FRESH_S
+        if load_live and not self._load_new:
+            return
+        if time.monotonic() - self._last_telemetry_monotonic < 0.8 / self.config.telemetry_rate_hz:
+            return  # faster than the telemetry rate: the next complete sample goes out
+        self._publish_telemetry()
+
+    def _publish_telemetry(self) -> None:
+        self._position_new = self._load_new = False
+        self._last_telemetry_monotonic = time.monotonic()
+        self.bridge.publish_telemetry(self.telemetry().encode())
+
+    async def _telemetry_loop(self, stop: asyncio.Event) -> None:
         period = 1.0 / self.config.telemetry_rate_hz
-        position_new = asyncio.Event()
-        load_new = asyncio.Event()
-        self.autopilot.on_position_sample = position_new.set
-        self.autopilot.on_load_sample = load_new.set
-        last = -math.inf
-        while not stop.is_set():
-            # Republishing a stale sample counts as latency at the ground; only do it when the
-            # stream has really stopped (three periods), not for a late sample.
-            deadline = time.monotonic() + 3.0 * period
+        self.autopilot.on_position_sample = self._on_position_sample
+        self.autopilot.on_load_sample = self._on_load_sample
+        try:
             while not stop.is_set():
-                load = self.autopilot.state.load
-                load_live = (
-                    load is not None and time.monotonic() - load.received_monotonic_s < LOAD_FRESH_S
-                )
-                if position_new.is_set() and (load_new.is_set() or not load_live):
-                    break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                waiter = load_new if position_new.is_set() else position_new
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(waiter.wait(), timeout=remaining)
-            now = time.monotonic()
-            if now - last < 0.8 * period:
-                await asyncio.sleep(0.8 * period - (now - last))
-                continue
-            position_new.clear()
-            load_new.clear()
-            last = now
-            self.bridge.publish_telemetry(self.telemetry().encode())
+                # Republishing a stale sample counts as latency at the ground; only do it when
+                # the stream has really stopped (three periods), not for a late one.
+                silent_for = time.monotonic() - self._last_telemetry_monotonic
+                await asyncio.sleep(max(period, 3.0 * period - silent_for))
+                with self._telemetry_lock:
+                    if time.monotonic() - self._last_telemetry_monotonic >= 3.0 * period:
+                        self._publish_telemetry()
+        finally:
+            self.autopilot.on_position_sample = None
+            self.autopilot.on_load_sample = None
+            self._telemetry_lock.acquire()  # a publish under way on MAVSDK's thread ends first
+            self._telemetry_lock.release()
 
     async def _status_loop(self, stop: asyncio.Event) -> None:
         last = 0.0
