@@ -5,7 +5,7 @@ interface), through MAVSDK's asyncio API. This is the only module of ``vehicle``
 Conventions at this edge (ARCHITECTURE.md): SI units and radians in, degrees only where MAVSDK
 wants them; world NED, body FRD, quaternions (w, x, y, z) rotating FRD to NED.
 
-Behaviour worth knowing (see ``notes/mavsdk_px4_contract.md``):
+Behaviour worth knowing:
 
 - ``state`` is kept current by MAVSDK's streams: the sample streams (position, attitude,
   rates, load) on MAVSDK's callback thread, the low-rate ones by a task each on the event
