@@ -8,6 +8,7 @@ Nothing here blocks inside a callback.
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from collections import deque
@@ -26,6 +27,8 @@ from vehicle.interface import (
     Status,
     Telemetry,
 )
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,7 @@ class FleetLink:
         self.keys = keys or Keys()
         self.vehicles: dict[int, VehicleView] = {}
         self.bad_messages = 0
+        self._misattributed_keys: set[str] = set()
         self._lock = threading.Lock()
         self._on_telemetry = on_telemetry
         self._keep_history = keep_history
@@ -148,6 +152,8 @@ class FleetLink:
         except MessageError:
             self.bad_messages += 1
             return
+        if not self._from_its_key(sample, telemetry.vehicle_id, "telemetry"):
+            return
         record = TelemetryRecord(telemetry, arrival)
         with self._lock:
             view = self._view(telemetry.vehicle_id)
@@ -163,8 +169,24 @@ class FleetLink:
         except MessageError:
             self.bad_messages += 1
             return
+        if not self._from_its_key(sample, status.vehicle_id, "status"):
+            return
         with self._lock:
             self._view(status.vehicle_id).status = status
+
+    def _from_its_key(self, sample: zenoh.Sample, vehicle_id: int, what: str) -> bool:
+        """A message counts only for the vehicle whose key it came on: one vehicle cannot
+        speak for another."""
+        key = str(sample.key_expr)
+        if self.keys.vehicle_id_of(key) == vehicle_id:
+            return True
+        self.bad_messages += 1
+        if key not in self._misattributed_keys:
+            self._misattributed_keys.add(key)
+            log.warning(
+                "%s on %s claims vehicle_id %d: dropped (and every such one)", what, key, vehicle_id
+            )
+        return False
 
     def _alive_sample(self, sample: zenoh.Sample) -> None:
         vehicle_id = self.keys.vehicle_id_of(str(sample.key_expr))
