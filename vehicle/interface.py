@@ -402,45 +402,76 @@ class Status:
         body = {
             "vehicle_id": self.vehicle_id,
             "mode": self.mode.name,
-            "reason": self.reason,
-            "failsafe": self.failsafe,
+            # Long texts are cut rather than make the whole status undecodable.
+            "reason": self.reason[:_STATUS_MAX_TEXT],
+            "failsafe": self.failsafe[:_STATUS_MAX_TEXT],
             "active_trajectory": self.active_trajectory,
             "loaded_trajectories": list(self.loaded_trajectories),
             "counters": dict(self.counters),
             "autopilot_connected": self.autopilot_connected,
-            "autopilot_url": self.autopilot_url,
+            "autopilot_url": self.autopilot_url[:_STATUS_MAX_TEXT],
         }
         return _frame(MessageType.STATUS, json.dumps(body).encode())
 
     @classmethod
     def decode(cls, payload: bytes) -> Status:
         body = _json_body(_expect(payload, MessageType.STATUS))
-        if "mode" in body and str(body["mode"]) not in VehicleMode.__members__:
+        _require(body, "status", _STATUS_REQUIRED)
+        mode = body["mode"]
+        if not isinstance(mode, str) or mode not in VehicleMode.__members__:
             modes = ", ".join(VehicleMode.__members__)
             raise MessageError("status.mode", f"must be one of {modes}")
-        try:
-            mode = VehicleMode[str(body["mode"])]
-            counters = {str(k): int(v) for k, v in dict(body.get("counters", {})).items()}
-            vehicle_id = int(body["vehicle_id"])
-            if not 1 <= vehicle_id <= 255:
-                raise MessageError("status.vehicle_id", "must be in 1..255")
-            return cls(
-                vehicle_id=vehicle_id,
-                mode=mode,
-                reason=str(body["reason"]),
-                failsafe=str(body["failsafe"]),
-                active_trajectory=str(body["active_trajectory"]),
-                loaded_trajectories=tuple(str(t) for t in body["loaded_trajectories"]),
-                counters=counters,
-                autopilot_connected=bool(body["autopilot_connected"]),
-                autopilot_url=str(body.get("autopilot_url", "")),
+        vehicle_id = body["vehicle_id"]
+        if type(vehicle_id) is not int or not 1 <= vehicle_id <= 255:
+            raise MessageError("status.vehicle_id", "must be an integer in 1..255")
+        trajectories = body["loaded_trajectories"]
+        if not isinstance(trajectories, list) or len(trajectories) > _STATUS_MAX_ITEMS:
+            raise MessageError(
+                "status.loaded_trajectories", f"must be a list of at most {_STATUS_MAX_ITEMS} ids"
             )
-        except MessageError:
-            raise
-        except KeyError as error:
-            raise MessageError(f"status.{error.args[0]}", "missing") from None
-        except (TypeError, ValueError, OverflowError) as error:
-            raise MessageError("status", f"malformed ({error})") from None
+        counters = body.get("counters", {})
+        if not isinstance(counters, dict) or len(counters) > _STATUS_MAX_ITEMS:
+            raise MessageError(
+                "status.counters", f"must be an object of at most {_STATUS_MAX_ITEMS} entries"
+            )
+        for name, value in counters.items():
+            if type(value) is not int or value < 0:
+                raise MessageError(f"status.counters.{name}", "must be an integer >= 0")
+        connected = body["autopilot_connected"]
+        if not isinstance(connected, bool):
+            raise MessageError("status.autopilot_connected", "must be true or false")
+        return cls(
+            vehicle_id=vehicle_id,
+            mode=VehicleMode[mode],
+            reason=_text("status.reason", body["reason"]),
+            failsafe=_text("status.failsafe", body["failsafe"]),
+            active_trajectory=_text("status.active_trajectory", body["active_trajectory"]),
+            loaded_trajectories=tuple(
+                _text(f"status.loaded_trajectories[{i}]", t) for i, t in enumerate(trajectories)
+            ),
+            counters=dict(counters),
+            autopilot_connected=connected,
+            autopilot_url=_text("status.autopilot_url", body.get("autopilot_url", "")),
+        )
+
+
+_STATUS_REQUIRED = (
+    "vehicle_id",
+    "mode",
+    "reason",
+    "failsafe",
+    "active_trajectory",
+    "loaded_trajectories",
+    "autopilot_connected",
+)
+_STATUS_MAX_ITEMS = 64
+_STATUS_MAX_TEXT = 512
+
+
+def _text(name: str, value: object) -> str:
+    if not isinstance(value, str) or len(value) > _STATUS_MAX_TEXT:
+        raise MessageError(name, f"must be a string of at most {_STATUS_MAX_TEXT} characters")
+    return value
 
 
 @dataclass(frozen=True)

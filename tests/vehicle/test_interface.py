@@ -578,11 +578,15 @@ def test_json_overflowing_numbers_are_not_finite() -> None:
             f"trajectory.position_ned_m{index}", Command.decode, frame(MessageType.COMMAND, body)
         )
     status = make_status().encode()
-    reject("status", Status.decode, status.replace(b'"vehicle_id": 2', b'"vehicle_id": 1e400'))
+    reject(
+        "status.vehicle_id",
+        Status.decode,
+        status.replace(b'"vehicle_id": 2', b'"vehicle_id": 1e400'),
+    )
     huge = b'"vehicle_id": 1' + b"0" * 400
     reject("status.vehicle_id", Status.decode, status.replace(b'"vehicle_id": 2', huge))
     raw = status.replace(b'"rejected_inputs": 2', b'"rejected_inputs": 1e400')
-    reject("status", Status.decode, raw)
+    reject("status.counters.rejected_inputs", Status.decode, raw)
 
 
 # --- status and reply rejects -------------------------------------------------------------------
@@ -618,19 +622,43 @@ def test_status_unknown_mode(mode: object) -> None:
 @pytest.mark.parametrize(
     ("name", "value", "field"),
     [
-        ("vehicle_id", "two", "status"),
-        ("vehicle_id", None, "status"),
+        ("vehicle_id", "two", "status.vehicle_id"),
+        ("vehicle_id", None, "status.vehicle_id"),
         ("vehicle_id", 0, "status.vehicle_id"),
         ("vehicle_id", 256, "status.vehicle_id"),
-        ("counters", {"a": "x"}, "status"),
-        ("counters", 3, "status"),
-        ("loaded_trajectories", 5, "status"),
+        ("vehicle_id", 2.7, "status.vehicle_id"),
+        ("vehicle_id", True, "status.vehicle_id"),
+        ("counters", {"a": "x"}, "status.counters.a"),
+        ("counters", {"a": 1.5}, "status.counters.a"),
+        ("counters", {"a": -1}, "status.counters.a"),
+        ("counters", 3, "status.counters"),
+        ("loaded_trajectories", 5, "status.loaded_trajectories"),
+        ("loaded_trajectories", ["ok", 7], "status.loaded_trajectories[1]"),
+        ("loaded_trajectories", ["t"] * 65, "status.loaded_trajectories"),
+        ("reason", ["a list"], "status.reason"),
+        ("reason", "x" * 513, "status.reason"),
+        ("failsafe", None, "status.failsafe"),
+        ("autopilot_connected", "false", "status.autopilot_connected"),
+        ("autopilot_connected", 0, "status.autopilot_connected"),
     ],
 )
 def test_status_wrong_types(name: str, value: object, field: str) -> None:
     body = json.loads(make_status().encode()[4:])
     body[name] = value
     reject(field, Status.decode, json_frame(MessageType.STATUS, body))
+
+
+def test_status_missing_fields_are_named() -> None:
+    body = json.loads(make_status().encode()[4:])
+    del body["failsafe"]
+    error = reject("status.failsafe", Status.decode, json_frame(MessageType.STATUS, body))
+    assert error.rule == "missing"
+
+
+def test_status_cuts_long_texts_so_it_stays_decodable() -> None:
+    status = make_status(reason="why " * 500)
+    decoded = Status.decode(status.encode())
+    assert decoded.reason == status.reason[:512]
 
 
 @pytest.mark.parametrize("accepted", [None, "yes", 1, 0, []])
