@@ -19,9 +19,11 @@ from sim_link.autopilot.laws import ControllerKind
 from sim_link.physics.params import FixedLoad, SlungLoad
 from vehicle.interface import Limits
 
-TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead")
+TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead", "navigate")
+NAVIGATION_CASES = ("swing-free", "fastest", "planner-current", "planner-next")
 DP_MODELS = ("kinematic", "closed-loop")
 LOAD_KINDS = ("none", "fixed", "slung")
+MAX_OBSTACLES = 256
 
 
 class MissionError(ValueError):
@@ -67,6 +69,16 @@ class Obstacle:
 
 
 @dataclass(frozen=True)
+class NavigationSpec:
+    """The mid-level planner's settings (``trajectory.method = "navigate"``)."""
+
+    case: str = "planner-next"
+    delta_safe_m: float = 0.1
+    vehicle_radius_m: float = 0.27
+    load_radius_m: float = 0.05
+
+
+@dataclass(frozen=True)
 class Mission:
     name: str
     description: str
@@ -76,6 +88,7 @@ class Mission:
     vehicles: tuple[VehicleSpec, ...]
     limits: Limits
     obstacles: tuple[Obstacle, ...] = field(default=())
+    navigation: NavigationSpec = field(default_factory=NavigationSpec)
 
 
 def shipped_missions() -> list[str]:
@@ -125,6 +138,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             "vehicles",
             "limits",
             "obstacles",
+            "navigation",
         },
     )
     name = reader.string(data, "name")
@@ -227,20 +241,64 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     except ValueError as error:
         raise MissionError(f"{source}: {error}") from None
 
+    raw_obstacles = data.get("obstacles", [])
+    if not isinstance(raw_obstacles, list):
+        raise MissionError(
+            f"{source}: obstacles: must be an array of tables ([[obstacles]] with min_ned_m "
+            "and max_ned_m)"
+        )
+    if len(raw_obstacles) > MAX_OBSTACLES:
+        raise MissionError(
+            f"{source}: obstacles: at most {MAX_OBSTACLES} boxes, got {len(raw_obstacles)}"
+        )
     obstacles = []
-    for i, o in enumerate(data.get("obstacles", [])):
+    for i, o in enumerate(raw_obstacles):
         where = f"obstacles[{i}]"
         if not isinstance(o, dict):
             raise MissionError(f"{source}: {where}: must be a table")
         reader.keys(o, where, {"min_ned_m", "max_ned_m"})
         low = reader.vector(o.get("min_ned_m"), f"{where}.min_ned_m")
         high = reader.vector(o.get("max_ned_m"), f"{where}.max_ned_m")
-        if any(a >= b for a, b in zip(low, high, strict=True)):
-            raise MissionError(f"{source}: {where}: min_ned_m must be < max_ned_m on every axis")
+        for axis, a, b in zip(("north", "east", "down"), low, high, strict=True):
+            if a >= b:
+                raise MissionError(
+                    f"{source}: {where}: min_ned_m must be < max_ned_m on every axis "
+                    f"({axis}: {a} >= {b})"
+                )
         obstacles.append(Obstacle(low, high))
 
+    nav_table = reader.table(data, "navigation", required=False)
+    reader.keys(
+        nav_table, "navigation", {"case", "delta_safe_m", "vehicle_radius_m", "load_radius_m"}
+    )
+    case = nav_table.get("case", "planner-next")
+    if case not in NAVIGATION_CASES:
+        raise MissionError(
+            f"{source}: navigation.case: must be one of {', '.join(NAVIGATION_CASES)}, got {case!r}"
+        )
+    navigation = NavigationSpec(
+        case=case,
+        delta_safe_m=reader.number(nav_table, "navigation.delta_safe_m", 0.1, low=0.0, high=5.0),
+        vehicle_radius_m=reader.number(
+            nav_table, "navigation.vehicle_radius_m", 0.27, low=0.0, high=5.0
+        ),
+        load_radius_m=reader.number(nav_table, "navigation.load_radius_m", 0.05, low=0.0, high=2.0),
+    )
+    if method == "navigate" and plant.load != "slung":
+        raise MissionError(
+            f"{source}: trajectory.method: navigate carries a slung load; plant.load is {load!r}"
+        )
+
     return Mission(
-        name, description, source, plant, trajectory, vehicle_specs, limits, tuple(obstacles)
+        name,
+        description,
+        source,
+        plant,
+        trajectory,
+        vehicle_specs,
+        limits,
+        tuple(obstacles),
+        navigation,
     )
 
 

@@ -46,8 +46,13 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
     """The vehicle's trajectory from its hover point with the mission's method; it ends at the
     last waypoint (the hold is flown as a hover after it)."""
     spec = mission.trajectory
-    waypoints = [start_ned_m + np.array(w) for w in spec.waypoints_ned_m]
     load = mission.plant.make_load()
+    trajectory_id = f"{mission.name}-v{vehicle_id}"[:64]
+    if spec.method == "navigate":
+        from groundstation.planning.navigation import plan_mission
+
+        return plan_mission(mission, start_ned_m, trajectory_id).trajectory
+    waypoints = [start_ned_m + np.array(w) for w in spec.waypoints_ned_m]
     result = plan_trajectory(
         spec.method,
         start_ned_m,
@@ -56,7 +61,7 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
         hummingbird,
         load,
         dp_model=spec.dp_model,
-        trajectory_id=f"{mission.name}-v{vehicle_id}"[:64],
+        trajectory_id=trajectory_id,
     )
     return result.trajectory
 

@@ -64,6 +64,9 @@ def add_plan_parser(subparsers: Any) -> None:
     )
     swing.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
     swing.set_defaults(handler=run_plan_swing_free)
+    from groundstation.planning.cli_navigation import add_plan_mission_parser
+
+    add_plan_mission_parser(kinds)
 
 
 def add_analyze_parser(subparsers: Any) -> Any:

@@ -48,7 +48,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from itertools import pairwise
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -57,11 +57,13 @@ from groundstation.planning.swing import (
     TRACK_ANGLE_RATE,
     TRACK_NX,
     TRACK_POS,
-    TRACK_VEL,
     TrackingModel,
 )
-from sim_link.physics.params import SlungLoad, QuadrotorParams
+from sim_link.physics.params import QuadrotorParams, SlungLoad
 from vehicle.interface import PolynomialTrajectory, Trajectory
+
+if TYPE_CHECKING:
+    from groundstation.mission import Mission
 
 SAMPLE_PERIOD_S = 0.02  # the vehicle's offboard loop: the plan is predicted and flown at 50 Hz
 # Minimum-jerk profile s(u) = 10 u^3 - 15 u^4 + 6 u^5: peak speed and acceleration per L / T^k.
@@ -347,7 +349,9 @@ class SwingPredictor:
 # --- the planner -----------------------------------------------------------------------------
 
 
-def minimum_duration_s(length_m: float, max_speed_m_s: float, max_acceleration_m_s2: float) -> float:
+def minimum_duration_s(
+    length_m: float, max_speed_m_s: float, max_acceleration_m_s2: float
+) -> float:
     """Shortest quintic rest-to-rest segment within the vehicle's speed and acceleration limits
     (at ``LIMIT_USE`` of them), rounded up to whole samples."""
     speed = QUINTIC_PEAK_SPEED * length_m / (LIMIT_USE * max_speed_m_s)
@@ -572,3 +576,53 @@ def fly_cases(
         CaseResult(plan, path, check_collisions(path, problem.obstacles, problem.bodies))
         for plan, path in zip(plans, paths, strict=True)
     ]
+
+
+# --- missions ------------------------------------------------------------------------------
+
+
+def problem_from_mission(
+    mission: Mission, start_ned_m: Sequence[float] | np.ndarray
+) -> NavigationProblem:
+    """The mission's path from ``start_ned_m`` (its waypoints are offsets from there) among
+    its obstacles (absolute, local NED)."""
+    start = np.asarray(start_ned_m, float)
+    spec = mission.navigation
+    return NavigationProblem(
+        start_ned_m=(float(start[0]), float(start[1]), float(start[2])),
+        waypoints_ned_m=tuple(
+            (float(start[0] + w[0]), float(start[1] + w[1]), float(start[2] + w[2]))
+            for w in mission.trajectory.waypoints_ned_m
+        ),
+        obstacles=tuple(Box(o.min_ned_m, o.max_ned_m) for o in mission.obstacles),
+        delta_safe_m=spec.delta_safe_m,
+        swing_free_duration_s=mission.trajectory.segment_duration_s,
+        max_speed_m_s=mission.limits.max_speed_m_s,
+        max_acceleration_m_s2=mission.limits.max_acceleration_m_s2,
+        bodies=Bodies(spec.vehicle_radius_m, spec.load_radius_m),
+    )
+
+
+def mission_hover_point(mission: Mission) -> tuple[float, float, float]:
+    """Where vehicle 1 hovers before the path: above the origin (where sim_link spawns it),
+    at the take-off altitude."""
+    return (0.0, 0.0, -mission.trajectory.altitude_m)
+
+
+def plan_mission(
+    mission: Mission,
+    start_ned_m: Sequence[float] | np.ndarray,
+    trajectory_id: str | None = None,
+    case: NavigationCase | str | None = None,
+) -> NavigationPlan:
+    """Plan a mission's path from ``start_ned_m`` with its ``[navigation]`` case (or ``case``)
+    for the Hummingbird with the mission's slung load."""
+    from sim_link.physics.params import hummingbird
+
+    load = mission.plant.make_load()
+    if not isinstance(load, SlungLoad):
+        raise ValueError(f"{mission.source}: the mid-level planner needs plant.load = 'slung'")
+    problem = problem_from_mission(mission, start_ned_m)
+    return plan_navigation(
+        problem, case or mission.navigation.case, hummingbird, load, trajectory_id
+    )

@@ -19,6 +19,9 @@ right-handed, z-down frame), so the viewer shows -z (up) as up:
 - ``world/vehicle{id}/flown``  LineStrips3D of the flown path (positions at least
                                ``FLOWN_MIN_STEP_M`` apart, the last ``FLOWN_MAX_POINTS``), re-logged
                                at most every ``FLOWN_PERIOD_S`` of sample time.
+- ``world/vehicle{id}/load_path`` LineStrips3D of the load's swept path, in world coordinates,
+                               decimated and re-logged like ``flown`` (what the obstacles must
+                               clear besides the vehicle).
 - ``plots/vehicle{id}/...``    Scalars: ``load_angle/{phi,theta}_deg``, ``tracking_error_m``,
                                ``position/{north,east,down}_m``, ``setpoint/{north,east,down}_m``,
                                ``latency_ms`` (arrival minus sample time).
@@ -149,6 +152,7 @@ class _Vehicle:
     rows: list[tuple[float, ...]] = field(default_factory=list)
     scene_logged: bool = False
     flown: deque[list[float]] = field(default_factory=lambda: deque(maxlen=FLOWN_MAX_POINTS))
+    swept: deque[list[float]] = field(default_factory=lambda: deque(maxlen=FLOWN_MAX_POINTS))
     flown_dirty: bool = False
     flown_time_ns: int | None = None
     flown_logged_ns: int | None = None
@@ -508,6 +512,13 @@ class RerunSink:
             if not vehicle.flown or math.dist(point, vehicle.flown[-1]) >= FLOWN_MIN_STEP_M:
                 vehicle.flown.append(point)
                 vehicle.flown_dirty = True
+        load_world = position[has_load] + np.einsum(
+            "nij,nj->ni", body_to_ned[has_load], offset_body[has_load]
+        )
+        for point in load_world.tolist():
+            if not vehicle.swept or math.dist(point, vehicle.swept[-1]) >= FLOWN_MIN_STEP_M:
+                vehicle.swept.append(point)
+                vehicle.flown_dirty = True
         vehicle.flown_time_ns = int(nanos[-1])
 
     @staticmethod
@@ -540,15 +551,20 @@ class RerunSink:
         last = vehicle.flown_logged_ns
         if not final and last is not None and vehicle.flown_time_ns - last < FLOWN_PERIOD_S * 1e9:
             return
-        points = np.array(vehicle.flown, dtype=np.float32)
         at = np.array([vehicle.flown_time_ns], dtype="datetime64[ns]")
-        stream.send_columns(
-            f"{vehicle_path(vehicle.vehicle_id)}/flown",
-            indexes=[rr.TimeColumn(TIMELINE, timestamp=at)],
-            columns=[
-                rr.components.LineStrip3DBatch(points[np.newaxis]).described(_STRIPS).partition()
-            ],
-        )
+        for suffix, path in (("flown", vehicle.flown), ("load_path", vehicle.swept)):
+            if len(path) < 2:
+                continue
+            points = np.array(path, dtype=np.float32)
+            stream.send_columns(
+                f"{vehicle_path(vehicle.vehicle_id)}/{suffix}",
+                indexes=[rr.TimeColumn(TIMELINE, timestamp=at)],
+                columns=[
+                    rr.components.LineStrip3DBatch(points[np.newaxis])
+                    .described(_STRIPS)
+                    .partition()
+                ],
+            )
         vehicle.flown_logged_ns = vehicle.flown_time_ns
         vehicle.flown_dirty = False
 
@@ -577,6 +593,12 @@ class RerunSink:
             f"{base}/flown",
             rr.CoordinateFrame(WORLD_FRAME),
             rr.LineStrips3D.from_fields(radii=[0.01], colors=[color]),
+            static=True,
+        )
+        stream.log(
+            f"{base}/load_path",
+            rr.CoordinateFrame(WORLD_FRAME),
+            rr.LineStrips3D.from_fields(radii=[0.006], colors=[_shade(vehicle_id, 0.6)]),
             static=True,
         )
         plots = plots_path(vehicle_id)

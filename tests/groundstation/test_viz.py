@@ -292,6 +292,14 @@ def test_plan_flown_path_and_obstacles_are_in_world_coordinates(
         assert np.allclose(flown[0], positions[0], atol=1e-6)
         nearest = np.abs(flown[:, None, :] - positions[None, :, :]).max(axis=2).min(axis=1)
         assert nearest.max() < 1e-6  # every flown point is a logged position
+        # The load's swept path: world coordinates, every point a logged load position.
+        assert rows(contents, f"{base}/load_path", "CoordinateFrame:frame") == [[WORLD_FRAME]]
+        swept = np.array(rows(contents, f"{base}/load_path", "LineStrips3D:strips")[-1][0])
+        loads = np.array([r.telemetry.load_position_ned_m for r in records[vid]])
+        loads = loads[np.isfinite(loads).all(axis=1)]
+        assert len(swept) >= 30
+        nearest = np.abs(swept[:, None, :] - loads[None, :, :]).max(axis=2).min(axis=1)
+        assert nearest.max() < 1e-5
     (centers,) = rows(contents, "/world/obstacles", "Boxes3D:centers")
     (half_sizes,) = rows(contents, "/world/obstacles", "Boxes3D:half_sizes")
     for box, center, half in zip(OBSTACLES, centers, half_sizes, strict=True):
