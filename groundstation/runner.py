@@ -204,5 +204,23 @@ def run_mission(
     finally:
         stop_refresh.set()
         refresher.join(timeout=1.0)
+    if mission.obstacles:
+        _add_collisions(mission, link, summary)
     progress.phase = "done" if summary["ok"] else "failed"
     return summary
+
+
+def _add_collisions(mission: Mission, link: FleetLink, summary: dict[str, Any]) -> None:
+    """Collisions of the flown vehicle and load (telemetry) with the mission's obstacles."""
+    from groundstation.planning.navigation import flown_collisions
+
+    for entry in summary.get("vehicles", []):
+        samples = [r.telemetry for r in link.history(entry["id"])]
+        if samples:
+            entry.update(
+                flown_collisions(
+                    mission,
+                    np.array([t.position_ned_m for t in samples]),
+                    np.array([t.load_position_ned_m for t in samples]),
+                )
+            )

@@ -626,3 +626,24 @@ def plan_mission(
     return plan_navigation(
         problem, case or mission.navigation.case, hummingbird, load, trajectory_id
     )
+
+
+def flown_collisions(
+    mission: Mission, vehicle_ned_m: np.ndarray, load_ned_m: np.ndarray
+) -> dict[str, Any]:
+    """Collisions of a flight logged elsewhere (e.g. telemetry through the real processes)
+    with the mission's obstacles; load samples that are not finite (no load message) are
+    skipped."""
+    boxes = [Box(o.min_ned_m, o.max_ned_m) for o in mission.obstacles]
+    bodies = Bodies(mission.navigation.vehicle_radius_m, mission.navigation.load_radius_m)
+    vehicle = clearance_m(
+        np.asarray(vehicle_ned_m, float).reshape(-1, 3), boxes, bodies.vehicle_radius_m
+    )
+    loads = np.asarray(load_ned_m, float).reshape(-1, 3)
+    load = clearance_m(loads[np.isfinite(loads).all(axis=1)], boxes, bodies.load_radius_m)
+    both = np.concatenate([vehicle, load])
+    return {
+        "vehicle_collisions": contact_episodes(vehicle) if vehicle.size else 0,
+        "load_collisions": contact_episodes(load) if load.size else 0,
+        "min_clearance_m": round(float(both.min()), 4) if both.size else None,
+    }
