@@ -549,12 +549,12 @@ class CaseResult:
             "min_clearance_m": round(c.min_clearance_m, 4),
             "vehicle_min_clearance_m": round(c.vehicle_min_clearance_m, 4),
             "load_min_clearance_m": round(c.load_min_clearance_m, 4),
-            "max_load_swing_deg": round(max_swing_deg(self.path, self.plan), 2),
+            "max_load_swing_deg": round(max_swing_deg(self.path), 2),
             "segments": [s.as_dict() for s in self.plan.segments],
         }
 
 
-def max_swing_deg(path: FlownPath, plan: NavigationPlan) -> float:
+def max_swing_deg(path: FlownPath) -> float:
     """Largest angle of the cable from the world vertical during the flight."""
     offset = path.load_ned_m - path.vehicle_ned_m
     horizontal = np.hypot(offset[:, 0], offset[:, 1])

@@ -276,3 +276,56 @@ def test_maze_mission_parses() -> None:
     assert mission.trajectory.method == "navigate"
     assert mission.navigation.case == "planner-next"
     assert len(mission.obstacles) == 6 and len(mission.trajectory.waypoints_ned_m) == 7
+
+
+def test_plan_mission_cli_json_and_plot(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    plot = tmp_path / "maze.png"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "groundstation",
+            "plan",
+            "mission",
+            "maze",
+            "--case",
+            "planner-next",
+            "--json",
+            "--plot",
+            str(plot),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    (case,) = summary["cases"]
+    assert case["case"] == "planner-next"
+    for key in ("total_time_s", "vehicle_collisions", "load_collisions", "min_clearance_m"):
+        assert key in case
+    assert case["vehicle_collisions"] == case["load_collisions"] == 0
+    assert plot.stat().st_size > 10_000
+
+
+def test_plan_mission_cli_names_a_blocked_segment(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    path = tmp_path / "blocked.toml"
+    path.write_text(
+        "name = 'blocked'\n[trajectory]\nmethod = 'navigate'\nwaypoints_ned_m = [[3,0,0]]\n"
+        "[[obstacles]]\nmin_ned_m = [1,-0.5,-3]\nmax_ned_m = [2,0.5,0]\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-m", "groundstation", "plan", "mission", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert result.returncode == 2
+    assert "segment 0" in result.stderr and "vehicle's radius" in result.stderr, result.stderr
