@@ -61,7 +61,11 @@ def run_plan_mission(args: argparse.Namespace) -> int:
             raise ValueError(f"--hold-s must be in [0, 60], got {args.hold_s}")
         mission = load_mission(args.file)
         if not mission.obstacles:
-            console.print(f"[yellow]{mission.source}: no [[obstacles]]; every case is safe")
+            console.print(
+                f"{mission.source}: no [[obstacles]]; every case is safe",
+                style="yellow",
+                markup=False,
+            )
         load = mission.plant.make_load()
         if not isinstance(load, SlungLoad):
             raise ValueError(f"{mission.source}: plant.load: the mid-level planner needs 'slung'")
@@ -98,7 +102,7 @@ def run_plan_mission(args: argparse.Namespace) -> int:
         print(
             f"{r['case']:<16s} {r['total_time_s']:12.2f} {ratio:>13s} "
             f"{r['vehicle_collisions']:12d} {r['load_collisions']:9d} "
-            f"{r['min_clearance_m']:15.3f} {r['max_load_swing_deg']:13.1f}"
+            f"{_metres(r['min_clearance_m']):>15s} {r['max_load_swing_deg']:13.1f}"
         )
     if args.plot is not None:
         plot_plan_view(args.plot, problem, results)
@@ -116,6 +120,10 @@ def run_plan_mission(args: argparse.Namespace) -> int:
             )
         )
     return 0
+
+
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
 
 
 def plot_plan_view(path: Path, problem: Any, results: list[Any]) -> None:

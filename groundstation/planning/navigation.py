@@ -20,6 +20,14 @@ vehicle. Obstacles are axis-aligned boxes (NED, metres). For each segment the pl
    (the vehicle with its PX4-like cascade and the load, linear, per horizontal axis), chained
    from segment to segment, so each segment starts from the swing the previous one left.
 
+A deviation from the seed: it generates each segment with its DP (section 5.2), the allowed
+angle entering the terminal target x_F of (5.12). Here the segment is a minimum-jerk profile
+whose duration is searched on the 50 Hz grid against the predicted swing: the constraint is on
+the whole segment, not only its end, and the search is a few milliseconds per segment. The
+planner bounds the load's angle relative to the vehicle; the vehicle's own tracking deviation
+(up to about 0.1 m across a gap on the maze) is left to the margins and shows in the flown
+check.
+
 The seed found (section 7.1, its third and fourth cases) that the allowed angle of a segment
 must account for the next segment: the load arrives at the waypoint swinging and keeps that
 swing into the next corridor. ``planner-current`` limits segment i by its own angle;
@@ -541,14 +549,18 @@ class CaseResult:
 
     def as_dict(self) -> dict[str, Any]:
         c = self.collisions
+
+        def metres(value: float) -> float | None:  # None: no obstacle at all (JSON has no inf)
+            return round(value, 4) if math.isfinite(value) else None
+
         return {
             "case": self.plan.case.value,
             "total_time_s": round(self.plan.total_time_s, 3),
             "vehicle_collisions": c.vehicle_collisions,
             "load_collisions": c.load_collisions,
-            "min_clearance_m": round(c.min_clearance_m, 4),
-            "vehicle_min_clearance_m": round(c.vehicle_min_clearance_m, 4),
-            "load_min_clearance_m": round(c.load_min_clearance_m, 4),
+            "min_clearance_m": metres(c.min_clearance_m),
+            "vehicle_min_clearance_m": metres(c.vehicle_min_clearance_m),
+            "load_min_clearance_m": metres(c.load_min_clearance_m),
             "max_load_swing_deg": round(max_swing_deg(self.path), 2),
             "segments": [s.as_dict() for s in self.plan.segments],
         }
@@ -645,5 +657,7 @@ def flown_collisions(
     return {
         "vehicle_collisions": contact_episodes(vehicle) if vehicle.size else 0,
         "load_collisions": contact_episodes(load) if load.size else 0,
-        "min_clearance_m": round(float(both.min()), 4) if both.size else None,
+        "min_clearance_m": round(float(both.min()), 4)
+        if both.size and np.isfinite(both.min())
+        else None,
     }
