@@ -118,20 +118,27 @@ def test_minimum_duration_meets_the_limits() -> None:
     assert 1.875 * 3.0 / shorter > 0.95 * 3.0 or 5.7735 * 3.0 / shorter**2 > 0.95 * 5.0
 
 
-def test_swing_predictor_matches_the_full_plant() -> None:
+@pytest.mark.parametrize(("duration_s", "tolerance_deg"), [(3.0, 0.5), (2.5, 2.0)])
+def test_swing_predictor_matches_the_full_plant(duration_s: float, tolerance_deg: float) -> None:
     """The planner's prediction (TrackingModel, linear) against the flown load angle from the
-    world vertical on the full plant, for a 3 m quintic in 2.5 s."""
+    world vertical on the full plant, for a 3 m quintic: close at moderate swing, and on the
+    safe side (larger) where the swing reaches 30 degrees and the linear model overestimates."""
     predictor = SwingPredictor(hummingbird, REFERENCE_SLUNG_LOAD)
     start, goal = np.array([0.0, 0.0, -1.5]), np.array([3.0, 0.0, -1.5])
-    steps = np.array([125])
+    steps = np.array([round(duration_s / 0.02)])
     peak, _, _ = predictor.candidates(predictor.rest_state(start[:2]), start[:2], goal[:2], steps)
     (path,) = fly_on_plant(
-        [quintic_chain(np.array([start, goal]), [2.5], "q")], hummingbird, REFERENCE_SLUNG_LOAD, 0.0
+        [quintic_chain(np.array([start, goal]), [duration_s], "q")],
+        hummingbird,
+        REFERENCE_SLUNG_LOAD,
+        0.0,
     )
     offset = path.load_ned_m - path.vehicle_ned_m
-    flown = np.arctan2(np.hypot(offset[:, 0], offset[:, 1]), offset[:, 2])
-    assert math.degrees(peak[0]) == pytest.approx(math.degrees(flown.max()), abs=1.5)
-    assert math.degrees(peak[0]) > 10.0  # a real swing, not a trivial agreement
+    flown = math.degrees(np.arctan2(np.hypot(offset[:, 0], offset[:, 1]), offset[:, 2]).max())
+    predicted = math.degrees(peak[0])
+    assert predicted == pytest.approx(flown, abs=tolerance_deg)
+    assert predicted >= flown - 0.5
+    assert flown > 15.0  # a real swing, not a trivial agreement
 
 
 def test_contact_episodes_and_collision_report() -> None:
