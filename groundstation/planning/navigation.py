@@ -24,9 +24,10 @@ A deviation from the seed: it generates each segment with its DP (section 5.2), 
 angle entering the terminal target x_F of (5.12). Here the segment is a minimum-jerk profile
 whose duration is searched on the 50 Hz grid against the predicted swing: the constraint is on
 the whole segment, not only its end, and the search is a few milliseconds per segment. The
-planner bounds the load's angle relative to the vehicle; the vehicle's own tracking deviation
-(up to about 0.1 m across a gap on the maze) is left to the margins and shows in the flown
-check.
+same prediction gives the vehicle's position: a candidate is also refused when the vehicle's
+body (the load pulls it off the line, it overshoots corners) comes within ``VEHICLE_MARGIN_M``
+of an obstacle (on the maze this never binds: the gaps leave the vehicle 0.04 m predicted,
+0.039 m flown).
 
 The seed found (section 7.1, its third and fourth cases) that the allowed angle of a segment
 must account for the next segment: the load arrives at the waypoint swinging and keeps that
@@ -79,6 +80,7 @@ QUINTIC_PEAK_SPEED = 1.875
 QUINTIC_PEAK_ACCELERATION = 10.0 / math.sqrt(3.0)
 LIMIT_USE = 0.95  # plan at 95% of the vehicle's limits, so its own checks never clamp
 MAX_ALLOWED_ANGLE_RAD = math.radians(60.0)  # beyond this the linear prediction is meaningless
+VEHICLE_MARGIN_M = 0.03  # the vehicle body's predicted clearance must exceed this (model error)
 
 
 class NavigationCase(Enum):
@@ -239,6 +241,7 @@ class SegmentPlan:
     duration_s: float
     predicted_peak_angle_rad: float
     predicted_end_amplitude_rad: float
+    predicted_vehicle_clearance_m: float  # the vehicle body's smallest predicted clearance
     feasible: bool  # the prediction keeps the load within the limit
 
     def as_dict(self) -> dict[str, Any]:
@@ -255,6 +258,7 @@ class SegmentPlan:
             "duration_s": r(self.duration_s, 3),
             "predicted_peak_angle_deg": r(math.degrees(self.predicted_peak_angle_rad), 2),
             "predicted_end_amplitude_deg": r(math.degrees(self.predicted_end_amplitude_rad), 2),
+            "predicted_vehicle_clearance_m": r(self.predicted_vehicle_clearance_m),
             "feasible": self.feasible,
         }
 
@@ -301,6 +305,19 @@ def _fmt(p: np.ndarray) -> str:
 # --- prediction of the swing ----------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Prediction:
+    """What ``SwingPredictor.candidates`` predicts per candidate duration j: the peak swing
+    angle from the vertical during the segment, the swing amplitude at its end, the state at
+    its end (J, 2, TRACK_NX), and the vehicle's (its origin's) smallest distance to the
+    obstacles during the segment."""
+
+    peak_angle_rad: np.ndarray
+    end_amplitude_rad: np.ndarray
+    end_state: np.ndarray
+    vehicle_distance_m: np.ndarray
+
+
 class SwingPredictor:
     """``TrackingModel`` per horizontal axis (north, east), zero-order hold at the sample
     period, over many candidate durations at once."""
@@ -318,17 +335,25 @@ class SwingPredictor:
         return x
 
     def candidates(
-        self, state: np.ndarray, a_m: np.ndarray, b_m: np.ndarray, steps: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fly a quintic a -> b (north, east) lasting ``steps[j]`` samples from ``state``, for
-        every j. Returns the peak swing angle during the segment (J,), the swing amplitude at
-        its end (J,) and the state at its end (J, 2, TRACK_NX)."""
+        self,
+        state: np.ndarray,
+        a_ned_m: np.ndarray,
+        b_ned_m: np.ndarray,
+        steps: np.ndarray,
+        obstacles: Sequence[Box] = (),
+    ) -> Prediction:
+        """Fly a quintic a -> b lasting ``steps[j]`` samples from ``state``, for every j (see
+        ``Prediction``). The swing is predicted on north and east; down follows the
+        reference."""
         J = len(steps)
         n_max = int(steps.max())
         x = np.broadcast_to(state, (J, 2, TRACK_NX)).copy()
+        a_3, b_3 = np.asarray(a_ned_m, float), np.asarray(b_ned_m, float)
+        a_m, b_m = a_3[:2], b_3[:2]
         d = (b_m - a_m)[None, :]
         T = steps[:, None] * SAMPLE_PERIOD_S
         peak = np.zeros(J)
+        clearance = np.full(J, math.inf)
         end_state = np.empty((J, 2, TRACK_NX))
         for k in range(n_max + 1):
             u = np.clip(k / steps, 0.0, 1.0)[:, None]
@@ -340,12 +365,17 @@ class SwingPredictor:
                 end_state[k == steps] = x[k == steps]
             angle = np.hypot(x[:, 0, TRACK_ANGLE], x[:, 1, TRACK_ANGLE])
             peak = np.where(k <= steps, np.maximum(peak, angle), peak)
+            if obstacles:
+                down = a_3[2] + (b_3[2] - a_3[2]) * s[:, 0]
+                vehicle = np.column_stack([x[:, 0, TRACK_POS], x[:, 1, TRACK_POS], down])
+                near = np.min([point_box_distance(vehicle, box) for box in obstacles], axis=0)
+                clearance = np.where(k <= steps, np.minimum(clearance, near), clearance)
             if k == n_max:
                 break
             ref = np.stack([a_m[None, :] + d * s, d * ds, d * dds], axis=-1)  # (J, 2, 3)
             ref[done] = np.stack([b_m, np.zeros(2), np.zeros(2)], axis=-1)
             x = x @ self.phi.T + ref @ self.gamma.T
-        return peak, self.amplitude(end_state), end_state
+        return Prediction(peak, self.amplitude(end_state), end_state, clearance)
 
     def amplitude(self, state: np.ndarray) -> np.ndarray:
         """Swing amplitude sqrt(angle^2 + (rate / omega)^2) over both axes (..., 2, NX)."""
@@ -399,7 +429,7 @@ def plan_navigation(
         )
         nan = math.nan
         segments = tuple(
-            SegmentPlan(i, L, v, c, eta, nan, problem.swing_free_duration_s, nan, nan, True)
+            SegmentPlan(i, L, v, c, eta, nan, problem.swing_free_duration_s, nan, nan, nan, True)
             for i, (L, v, c, eta) in enumerate(geometry)
         )
         return NavigationPlan(case, result.trajectory, segments)
@@ -423,23 +453,43 @@ def plan_navigation(
             limit = allowed[i]
             if case is NavigationCase.PLANNER_NEXT and i + 1 < len(allowed):
                 limit = min(limit, allowed[i + 1])
-        peak, end_amplitude, end_state = predictor.candidates(state, a[:2], b[:2], steps)
+        L, v, c, eta = geometry[i]
         if case is NavigationCase.FASTEST:
+            predicted = predictor.candidates(state, a, b, steps, problem.obstacles)
             j, feasible = 0, True
         else:
-            worst = np.maximum(peak, end_amplitude)
-            ok = np.flatnonzero(worst <= limit)
+            predicted = predictor.candidates(state, a, b, steps, problem.obstacles)
+            # The vehicle's body must stay out too: the load's pull and the swing it arrives
+            # with push it off the line, and it overshoots the corners.
+            vehicle_excess = (
+                problem.bodies.vehicle_radius_m + VEHICLE_MARGIN_M - predicted.vehicle_distance_m
+            )
+            worst = np.maximum(
+                np.maximum(predicted.peak_angle_rad, predicted.end_amplitude_rad) / max(limit, 1e-9)
+                - 1.0,
+                vehicle_excess,
+            )
+            ok = np.flatnonzero(worst <= 0.0)
             feasible = ok.size > 0
             # Nothing fits (the load arrived swinging more than this corridor allows): the
-            # duration that keeps the swing smallest.
+            # duration that violates the limits least.
             j = int(ok[0]) if feasible else int(np.argmin(worst))
-        state = end_state[j]
+        state = predicted.end_state[j]
         duration = float(steps[j]) * SAMPLE_PERIOD_S
         durations.append(duration)
-        L, v, c, eta = geometry[i]
         plans.append(
             SegmentPlan(
-                i, L, v, c, eta, limit, duration, float(peak[j]), float(end_amplitude[j]), feasible
+                i,
+                L,
+                v,
+                c,
+                eta,
+                limit,
+                duration,
+                float(predicted.peak_angle_rad[j]),
+                float(predicted.end_amplitude_rad[j]),
+                float(predicted.vehicle_distance_m[j] - problem.bodies.vehicle_radius_m),
+                feasible,
             )
         )
     trajectory = quintic_chain(points, durations, trajectory_id)

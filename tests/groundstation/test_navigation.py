@@ -11,6 +11,7 @@ import pytest
 
 from groundstation.mission import MissionError, load_mission
 from groundstation.planning.navigation import (
+    VEHICLE_MARGIN_M,
     Bodies,
     Box,
     FlownPath,
@@ -126,7 +127,7 @@ def test_swing_predictor_matches_the_full_plant(duration_s: float, tolerance_deg
     predictor = SwingPredictor(hummingbird, REFERENCE_SLUNG_LOAD)
     start, goal = np.array([0.0, 0.0, -1.5]), np.array([3.0, 0.0, -1.5])
     steps = np.array([round(duration_s / 0.02)])
-    peak, _, _ = predictor.candidates(predictor.rest_state(start[:2]), start[:2], goal[:2], steps)
+    prediction = predictor.candidates(predictor.rest_state(start[:2]), start[:2], goal[:2], steps)
     (path,) = fly_on_plant(
         [quintic_chain(np.array([start, goal]), [duration_s], "q")],
         hummingbird,
@@ -135,7 +136,7 @@ def test_swing_predictor_matches_the_full_plant(duration_s: float, tolerance_deg
     )
     offset = path.load_ned_m - path.vehicle_ned_m
     flown = math.degrees(np.arctan2(np.hypot(offset[:, 0], offset[:, 1]), offset[:, 2]).max())
-    predicted = math.degrees(peak[0])
+    predicted = math.degrees(prediction.peak_angle_rad[0])
     assert predicted == pytest.approx(flown, abs=tolerance_deg)
     assert predicted >= flown - 0.5
     assert flown > 15.0  # a real swing, not a trivial agreement
@@ -175,6 +176,7 @@ def test_planner_next_limits_a_segment_by_the_next_one() -> None:
         assert segment.feasible
         assert segment.predicted_peak_angle_rad <= expected + 1e-12
         assert segment.predicted_end_amplitude_rad <= expected + 1e-12
+        assert segment.predicted_vehicle_clearance_m >= VEHICLE_MARGIN_M
     for segment in current.segments:
         assert segment.limit_angle_rad == pytest.approx(segment.allowed_angle_rad)
     # planner-current's first lane arrives swinging more than the next gap allows
@@ -206,6 +208,10 @@ def test_four_cases_on_the_maze_flown_on_the_full_plant() -> None:
     assert nxt.plan.total_time_s <= 0.75 * swing_free.plan.total_time_s
     assert fastest.collisions.vehicle_collisions + fastest.collisions.load_collisions > 0
     assert fastest.plan.total_time_s < nxt.plan.total_time_s
+    # The vehicle's predicted clearance (its position from the same linear model) is what
+    # it flew, within 2 cm.
+    predicted = min(s.predicted_vehicle_clearance_m for s in nxt.plan.segments)
+    assert nxt.collisions.vehicle_min_clearance_m == pytest.approx(predicted, abs=0.02)
     # Flown, not just planned: the flight reached the last waypoint and settled.
     end = nxt.path.vehicle_ned_m[-1]
     assert np.linalg.norm(end - problem.points()[-1]) < 0.1
