@@ -282,7 +282,8 @@ class Px4Autopilot:
             self._note(MAV_SEVERITY_CRITICAL, "Failsafe: landing")
 
         if self.armed and on_ground and self.landed_state == LandedState.ON_GROUND:
-            idle_for = t_s - self._on_ground_since
+            # PX4 counts from arming (or touchdown), not from power-on on the ground.
+            idle_for = t_s - max(self._on_ground_since, self._armed_at)
             limit = (
                 self.param("COM_DISARM_LAND") if self._has_flown else self.param("COM_DISARM_PRFLT")
             )

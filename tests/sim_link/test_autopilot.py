@@ -152,3 +152,15 @@ def test_idle_prearm_disarms_after_com_disarm_prflt() -> None:
     assert sim.autopilot.armed
     sim.run(1.0)
     assert not sim.autopilot.armed
+
+
+def test_prearm_idle_time_counts_from_arming_not_from_power_on() -> None:
+    # A vehicle that waits on the ground longer than COM_DISARM_PRFLT before arming (a slow
+    # start, planning on the ground) must still get the full time after arming.
+    sim = Clock(AutopilotParams(COM_DISARM_PRFLT=1.0))
+    sim.run(3.0)
+    sim.autopilot.arm(sim.t_s)
+    sim.run(0.5)
+    assert sim.autopilot.armed
+    sim.run(1.0)
+    assert not sim.autopilot.armed
