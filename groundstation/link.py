@@ -193,6 +193,15 @@ class FleetLink:
             view = self.vehicles.get(vehicle_id)
             return list(view.history) if view else []
 
+    def telemetry_publisher(self, vehicle_id: int) -> Callable[[bytes], None]:
+        """A publisher on a vehicle's telemetry key (a virtual consensus leader speaks as one)."""
+        publisher = self._session.declare_publisher(
+            self.keys.telemetry(vehicle_id),
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=True,
+        )
+        return publisher.put
+
     def send(self, vehicle_id: int, command: Command, timeout_s: float = 10.0) -> CommandReply:
         return self.send_raw(vehicle_id, command.encode(), timeout_s)
 

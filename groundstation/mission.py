@@ -15,6 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from groundstation.consensus.spec import ConsensusSpec, parse_consensus
 from sim_link.autopilot.laws import ControllerKind
 from sim_link.physics.params import FixedLoad, SlungLoad
 from vehicle.interface import Limits
@@ -58,6 +59,7 @@ class TrajectorySpec:
 class VehicleSpec:
     id: int
     offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    parent: int | None = None  # consensus: the in-neighbour (see groundstation/consensus)
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class Mission:
     vehicles: tuple[VehicleSpec, ...]
     limits: Limits
     obstacles: tuple[Obstacle, ...] = field(default=())
+    consensus: ConsensusSpec | None = None
 
 
 def shipped_missions() -> list[str]:
@@ -125,6 +128,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             "vehicles",
             "limits",
             "obstacles",
+            "consensus",
         },
     )
     name = reader.string(data, "name")
@@ -189,6 +193,17 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
         waypoints_ned_m=points,
     )
 
+    if vehicles is not None and "consensus" in data:
+        # A consensus mission's vehicles carry the graph: --vehicles N flies its first N.
+        listed = data.get("vehicles")
+        if not isinstance(listed, list) or not 1 <= vehicles <= len(listed):
+            count = len(listed) if isinstance(listed, list) else 0
+            raise MissionError(
+                f"{source}: vehicles: this consensus mission lists {count} vehicle(s); "
+                f"--vehicles must be 1..{count}, got {vehicles}"
+            )
+        data = dict(data, vehicles=listed[:vehicles])
+        vehicles = None
     if vehicles is not None:
         if not 1 <= vehicles <= 16:
             raise MissionError(f"{source}: vehicles: must be 1..16, got {vehicles}")
@@ -202,7 +217,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             where = f"vehicles[{i}]"
             if not isinstance(v, dict):
                 raise MissionError(f"{source}: {where}: must be a table")
-            reader.keys(v, where, {"id", "offset_ned_m"})
+            reader.keys(v, where, {"id", "offset_ned_m", "parent"})
             vehicle_id = v.get("id")
             if (
                 not isinstance(vehicle_id, int)
@@ -211,7 +226,12 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             ):
                 raise MissionError(f"{source}: {where}.id: must be an integer in 1..255")
             offset = reader.vector(v.get("offset_ned_m", [0.0, 0.0, 0.0]), f"{where}.offset_ned_m")
-            specs.append(VehicleSpec(vehicle_id, offset))
+            parent = v.get("parent")
+            if parent is not None and (
+                not isinstance(parent, int) or isinstance(parent, bool) or not 1 <= parent <= 255
+            ):
+                raise MissionError(f"{source}: {where}.parent: must be an integer in 1..255")
+            specs.append(VehicleSpec(vehicle_id, offset, parent))
         ids = [s.id for s in specs]
         if len(set(ids)) != len(ids):
             raise MissionError(f"{source}: vehicles: ids must be unique, got {ids}")
@@ -239,8 +259,23 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             raise MissionError(f"{source}: {where}: min_ned_m must be < max_ned_m on every axis")
         obstacles.append(Obstacle(low, high))
 
+    consensus = None
+    if "consensus" in data:
+        consensus = parse_consensus(
+            reader.table(data, "consensus"),
+            [(v.id, v.parent, v.offset_ned_m) for v in vehicle_specs],
+            reader.fail,
+        )
     return Mission(
-        name, description, source, plant, trajectory, vehicle_specs, limits, tuple(obstacles)
+        name,
+        description,
+        source,
+        plant,
+        trajectory,
+        vehicle_specs,
+        limits,
+        tuple(obstacles),
+        consensus,
     )
 
 

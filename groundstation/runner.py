@@ -115,6 +115,12 @@ def run_mission(
 ) -> dict[str, Any]:
     """Fly ``mission``; returns the summary (``ok`` False with ``error`` on a failure, after
     trying to land every vehicle)."""
+    if mission.consensus is not None:
+        from groundstation.consensus.runner import run_consensus_mission
+
+        return run_consensus_mission(
+            mission, link, progress, on_plan=on_plan, discovery_timeout_s=discovery_timeout_s
+        )
     progress = progress or Progress()
     ids = [v.id for v in mission.vehicles]
     fleet = Fleet(link, ids)

@@ -138,6 +138,7 @@ class CommandKind(enum.Enum):
     LOAD_TRAJECTORY = "load_trajectory"
     START_TRAJECTORY = "start_trajectory"
     ABORT = "abort"
+    START_CONSENSUS = "start_consensus"
 
 
 # --- limits (the vehicle enforces them; planners plan within them) ------------------------
@@ -397,6 +398,7 @@ class Status:
     counters: dict[str, int] = field(default_factory=dict)
     autopilot_connected: bool = False
     autopilot_url: str = ""
+    consensus: str = ""  # a follower's consensus state ("following 1", "holding: ...")
 
     def encode(self) -> bytes:
         body = {
@@ -409,6 +411,7 @@ class Status:
             "counters": dict(self.counters),
             "autopilot_connected": self.autopilot_connected,
             "autopilot_url": self.autopilot_url,
+            "consensus": self.consensus,
         }
         return _frame(MessageType.STATUS, json.dumps(body).encode())
 
@@ -434,6 +437,7 @@ class Status:
                 counters=counters,
                 autopilot_connected=bool(body["autopilot_connected"]),
                 autopilot_url=str(body.get("autopilot_url", "")),
+                consensus=str(body.get("consensus", "")),
             )
         except MessageError:
             raise
@@ -738,6 +742,225 @@ def _require(body: dict[str, Any], where: str, names: tuple[str, ...]) -> None:
             raise MessageError(f"{where}.{name}", "missing")
 
 
+# --- consensus (seed section 7.2) ------------------------------------------------------------
+
+MAX_CONSENSUS_NEIGHBOURS = 8
+MAX_FORMATION_OFFSET_M = 100.0
+MAX_CONSENSUS_GAIN_M_S2 = 50.0
+
+
+def _vehicle_id(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
+        raise MessageError(name, f"must be an integer in 1..255, got {value!r}")
+    return value
+
+
+def _vector(name: str, value: object, limit: float) -> Vector3:
+    if not isinstance(value, list | tuple | np.ndarray) or len(value) != 3:
+        raise MessageError(name, "must be [north, east, down] in metres")
+    north, east, down = (_finite(f"{name}[{i}]", v, -limit, limit) for i, v in enumerate(value))
+    return (north, east, down)
+
+
+@dataclass(frozen=True)
+class ConsensusNeighbour:
+    """An in-neighbour j of the follower (not the leader): whose telemetry it listens to, the
+    edge weight a_ij and j's formation offset d_j."""
+
+    vehicle_id: int
+    weight: float
+    offset_ned_m: Vector3
+
+    def __post_init__(self) -> None:
+        _vehicle_id("consensus.neighbours.vehicle_id", self.vehicle_id)
+        _finite("consensus.neighbours.weight", self.weight, 0.0, 1000.0)
+        object.__setattr__(
+            self,
+            "offset_ned_m",
+            _vector("consensus.neighbours.offset_ned_m", self.offset_ned_m, MAX_FORMATION_OFFSET_M),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ConsensusPlan:
+    """The ground station's consensus command for one follower (eq. 7.4).
+
+    The follower flies ``leader_trajectory`` (the leader's, absolute NED) shifted by its own
+    ``offset_ned_m`` from ``start_unix_s`` on, and adds kappa_i computed from the telemetry of
+    its ``neighbours`` (weights a_ij) and of the leader (weight ``leader_weight`` = b_i, > 0
+    iff the leader is an in-neighbour). The leader is a vehicle or a virtual one the ground
+    station publishes under ``leader_id``; its offset is zero by definition. A neighbour whose
+    telemetry is older than ``stale_after_s`` stops the follower's tracking: it holds.
+    Gains: s1 > s2 + a_max and s2 > a_max (a_max = ``leader_max_acceleration_m_s2``);
+    boundary layers 0 = the ideal sgn.
+    """
+
+    consensus_id: str
+    vehicle_id: int
+    offset_ned_m: Vector3
+    leader_id: int
+    leader_weight: float
+    neighbours: tuple[ConsensusNeighbour, ...]
+    s1_m_s2: float
+    s2_m_s2: float
+    leader_max_acceleration_m_s2: float
+    boundary_position_m: float
+    boundary_velocity_m_s: float
+    leader_trajectory: Trajectory
+    start_unix_s: float
+    stale_after_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        _string("consensus.id", self.consensus_id)
+        _vehicle_id("consensus.vehicle_id", self.vehicle_id)
+        _vehicle_id("consensus.leader_id", self.leader_id)
+        object.__setattr__(
+            self,
+            "offset_ned_m",
+            _vector("consensus.offset_ned_m", self.offset_ned_m, MAX_FORMATION_OFFSET_M),
+        )
+        _finite("consensus.leader_weight", self.leader_weight, 0.0, 1000.0)
+        if not isinstance(self.neighbours, tuple) or not all(
+            isinstance(n, ConsensusNeighbour) for n in self.neighbours
+        ):
+            raise MessageError("consensus.neighbours", "must be a tuple of ConsensusNeighbour")
+        if len(self.neighbours) > MAX_CONSENSUS_NEIGHBOURS:
+            raise MessageError(
+                "consensus.neighbours",
+                f"at most {MAX_CONSENSUS_NEIGHBOURS}, got {len(self.neighbours)}",
+            )
+        ids = [n.vehicle_id for n in self.neighbours]
+        if len(set(ids)) != len(ids):
+            raise MessageError("consensus.neighbours", f"vehicle ids must be unique, got {ids}")
+        if self.vehicle_id in ids or self.leader_id in ids:
+            raise MessageError(
+                "consensus.neighbours",
+                "must not list the vehicle itself or the leader (the leader's edge is "
+                "leader_weight)",
+            )
+        if self.leader_id == self.vehicle_id:
+            raise MessageError("consensus.leader_id", "a follower cannot be its own leader")
+        if self.leader_weight + sum(n.weight for n in self.neighbours) <= 0.0:
+            raise MessageError(
+                "consensus.leader_weight", "leader_weight plus the neighbour weights must be > 0"
+            )
+        a_max = _finite(
+            "consensus.leader_max_acceleration_m_s2",
+            self.leader_max_acceleration_m_s2,
+            0.0,
+            MAX_CONSENSUS_GAIN_M_S2,
+        )
+        s2 = _finite("consensus.s2_m_s2", self.s2_m_s2, 0.0, MAX_CONSENSUS_GAIN_M_S2)
+        s1 = _finite("consensus.s1_m_s2", self.s1_m_s2, 0.0, MAX_CONSENSUS_GAIN_M_S2)
+        if not s2 > a_max:
+            raise MessageError(
+                "consensus.s2_m_s2", f"must be > leader_max_acceleration_m_s2 ({a_max}), got {s2}"
+            )
+        if not s1 > s2 + a_max:
+            raise MessageError(
+                "consensus.s1_m_s2",
+                f"must be > s2_m_s2 + leader_max_acceleration_m_s2 ({s2 + a_max}), got {s1}",
+            )
+        _finite("consensus.boundary_position_m", self.boundary_position_m, 0.0, 10.0)
+        _finite("consensus.boundary_velocity_m_s", self.boundary_velocity_m_s, 0.0, 10.0)
+        if not isinstance(self.leader_trajectory, SampledTrajectory | PolynomialTrajectory):
+            raise MessageError("consensus.leader_trajectory", "must be a trajectory")
+        _finite("consensus.start_unix_s", self.start_unix_s, 0.0)
+        _finite("consensus.stale_after_s", self.stale_after_s, 0.05, 10.0)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.consensus_id,
+            "vehicle_id": self.vehicle_id,
+            "offset_ned_m": list(self.offset_ned_m),
+            "leader_id": self.leader_id,
+            "leader_weight": self.leader_weight,
+            "neighbours": [
+                {
+                    "vehicle_id": n.vehicle_id,
+                    "weight": n.weight,
+                    "offset_ned_m": list(n.offset_ned_m),
+                }
+                for n in self.neighbours
+            ],
+            "s1_m_s2": self.s1_m_s2,
+            "s2_m_s2": self.s2_m_s2,
+            "leader_max_acceleration_m_s2": self.leader_max_acceleration_m_s2,
+            "boundary_position_m": self.boundary_position_m,
+            "boundary_velocity_m_s": self.boundary_velocity_m_s,
+            "leader_trajectory": self.leader_trajectory.to_json(),
+            "start_unix_s": self.start_unix_s,
+            "stale_after_s": self.stale_after_s,
+        }
+
+    @classmethod
+    def from_json(cls, body: object) -> ConsensusPlan:
+        if not isinstance(body, dict):
+            raise MessageError("consensus", "must be an object")
+        allowed = {
+            "id",
+            "vehicle_id",
+            "offset_ned_m",
+            "leader_id",
+            "leader_weight",
+            "neighbours",
+            "s1_m_s2",
+            "s2_m_s2",
+            "leader_max_acceleration_m_s2",
+            "boundary_position_m",
+            "boundary_velocity_m_s",
+            "leader_trajectory",
+            "start_unix_s",
+            "stale_after_s",
+        }
+        unknown = sorted(set(body) - allowed)
+        if unknown:
+            raise MessageError(f"consensus.{unknown[0]}", "unknown field")
+        _require(body, "consensus", tuple(sorted(allowed - {"stale_after_s"})))
+        raw_neighbours = body["neighbours"]
+        if not isinstance(raw_neighbours, list):
+            raise MessageError("consensus.neighbours", "must be a list")
+        if len(raw_neighbours) > MAX_CONSENSUS_NEIGHBOURS:
+            raise MessageError("consensus.neighbours", f"at most {MAX_CONSENSUS_NEIGHBOURS}")
+        neighbours = []
+        for i, raw in enumerate(raw_neighbours):
+            where = f"consensus.neighbours[{i}]"
+            if not isinstance(raw, dict):
+                raise MessageError(where, "must be an object")
+            _require(raw, where, ("vehicle_id", "weight", "offset_ned_m"))
+            neighbours.append(
+                ConsensusNeighbour(
+                    _vehicle_id(f"{where}.vehicle_id", raw["vehicle_id"]),
+                    _finite(f"{where}.weight", raw["weight"], 0.0, 1000.0),
+                    _vector(f"{where}.offset_ned_m", raw["offset_ned_m"], MAX_FORMATION_OFFSET_M),
+                )
+            )
+        return cls(
+            consensus_id=_string("consensus.id", body["id"]),
+            vehicle_id=_vehicle_id("consensus.vehicle_id", body["vehicle_id"]),
+            offset_ned_m=_vector(
+                "consensus.offset_ned_m", body["offset_ned_m"], MAX_FORMATION_OFFSET_M
+            ),
+            leader_id=_vehicle_id("consensus.leader_id", body["leader_id"]),
+            leader_weight=_finite("consensus.leader_weight", body["leader_weight"]),
+            neighbours=tuple(neighbours),
+            s1_m_s2=_finite("consensus.s1_m_s2", body["s1_m_s2"]),
+            s2_m_s2=_finite("consensus.s2_m_s2", body["s2_m_s2"]),
+            leader_max_acceleration_m_s2=_finite(
+                "consensus.leader_max_acceleration_m_s2", body["leader_max_acceleration_m_s2"]
+            ),
+            boundary_position_m=_finite(
+                "consensus.boundary_position_m", body["boundary_position_m"]
+            ),
+            boundary_velocity_m_s=_finite(
+                "consensus.boundary_velocity_m_s", body["boundary_velocity_m_s"]
+            ),
+            leader_trajectory=trajectory_from_json(body["leader_trajectory"]),
+            start_unix_s=_finite("consensus.start_unix_s", body["start_unix_s"]),
+            stale_after_s=_finite("consensus.stale_after_s", body.get("stale_after_s", 0.5)),
+        )
+
+
 # --- commands ------------------------------------------------------------------------------
 
 
@@ -747,7 +970,7 @@ class Command:
 
     ``altitude_m`` (TAKEOFF, above the take-off point), ``trajectory`` (LOAD_TRAJECTORY),
     ``trajectory_id`` and ``start_unix_s`` (START_TRAJECTORY: when t = 0 of the trajectory is,
-    in Unix time, so several vehicles start together).
+    in Unix time, so several vehicles start together), ``consensus`` (START_CONSENSUS).
     """
 
     kind: CommandKind
@@ -755,8 +978,13 @@ class Command:
     trajectory: Trajectory | None = None
     trajectory_id: str | None = None
     start_unix_s: float | None = None
+    consensus: ConsensusPlan | None = None
 
     def __post_init__(self) -> None:
+        if self.kind == CommandKind.START_CONSENSUS and not isinstance(
+            self.consensus, ConsensusPlan
+        ):
+            raise MessageError("command.consensus", "missing")
         if self.kind == CommandKind.TAKEOFF:
             _finite("command.altitude_m", self.altitude_m, 0.1, 100.0)
         if self.kind == CommandKind.LOAD_TRAJECTORY and self.trajectory is None:
@@ -775,6 +1003,8 @@ class Command:
             body["trajectory_id"] = self.trajectory_id
         if self.start_unix_s is not None:
             body["start_unix_s"] = self.start_unix_s
+        if self.consensus is not None:
+            body["consensus"] = self.consensus.to_json()
         return _frame(MessageType.COMMAND, json.dumps(body, allow_nan=False).encode())
 
     @classmethod
@@ -790,6 +1020,11 @@ class Command:
             if "trajectory" not in body:
                 raise MessageError("command.trajectory", "missing")
             trajectory = trajectory_from_json(body["trajectory"])
+        consensus = None
+        if kind == CommandKind.START_CONSENSUS:
+            if "consensus" not in body:
+                raise MessageError("command.consensus", "missing")
+            consensus = ConsensusPlan.from_json(body["consensus"])
         altitude = body.get("altitude_m")
         start = body.get("start_unix_s")
         trajectory_id = body.get("trajectory_id")
@@ -801,4 +1036,5 @@ class Command:
             if trajectory_id is None
             else _string("command.trajectory_id", trajectory_id),
             start_unix_s=None if start is None else _finite("command.start_unix_s", start),
+            consensus=consensus,
         )

@@ -23,10 +23,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vehicle.autopilot import LOAD_FRESH_S, AutopilotError, AutopilotLink
+from vehicle.consensus import ConsensusFollower
 from vehicle.interface import (
     Command,
     CommandKind,
     CommandReply,
+    ConsensusPlan,
     Keys,
     MessageError,
     Status,
@@ -108,6 +110,8 @@ class VehicleNode:
         self.hold_point = np.full(3, np.nan)
         self.hold_yaw = 0.0
         self.reference = np.full(3, np.nan)
+        self.consensus: ConsensusFollower | None = None  # drives self.active while it is its
+        self.consensus_state = ""
         self.counters = {
             "rejected_inputs": 0,
             "clamped_setpoints": 0,
@@ -313,6 +317,7 @@ class VehicleNode:
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
 
+        self._supervise_consensus(now)
         if self.mode == VehicleMode.TRACKING and self.active is not None:
             t = time.time() - self.active.start_unix_s
             if t > self.active.trajectory.duration_s:
@@ -356,12 +361,10 @@ class VehicleNode:
             t = time.time() - self.active.start_unix_s
             sample = self.active.trajectory.sample(t)
             yaw = sample.yaw_rad if self.active.trajectory.has_yaw else self.hold_yaw
-            return Setpoint(
-                sample.position_ned_m,
-                sample.velocity_ned_m_s,
-                sample.acceleration_ned_m_s2,
-                yaw,
-            )
+            acceleration = sample.acceleration_ned_m_s2
+            if self.consensus is not None and self.active.trajectory is self.consensus.trajectory:
+                acceleration = acceleration + self._consensus_term()
+            return Setpoint(sample.position_ned_m, sample.velocity_ned_m_s, acceleration, yaw)
         if self.mode in (VehicleMode.HOVER, VehicleMode.HOLD) and np.all(
             np.isfinite(self.hold_point)
         ):
@@ -511,6 +514,9 @@ class VehicleNode:
                 await self.autopilot.hold()
                 self._set_mode(VehicleMode.HOLD, f"{kind.value}: autopilot hold")
             return ""
+        if kind == CommandKind.START_CONSENSUS:
+            assert command.consensus is not None
+            return await self._start_consensus(command.consensus)
         if kind == CommandKind.START_TRAJECTORY:
             assert command.trajectory_id is not None and command.start_unix_s is not None
             trajectory = self.trajectories.get(command.trajectory_id)
@@ -601,7 +607,110 @@ class VehicleNode:
             counters=dict(self.counters),
             autopilot_connected=self.autopilot.state.connected,
             autopilot_url=self.config.autopilot_url,
+            consensus=self.consensus_state,
         )
+
+    # --- consensus (a follower of seed section 7.2; the law is vehicle/consensus.py) ---------
+
+    async def _start_consensus(self, plan: ConsensusPlan) -> str:
+        """Accept a consensus plan: subscribe to the neighbours, wait for their telemetry,
+        check the shifted trajectory like any other, and track it with kappa_i added."""
+        if plan.vehicle_id != self.config.vehicle_id:
+            return (
+                f"consensus plan is for vehicle {plan.vehicle_id}, this is {self.config.vehicle_id}"
+            )
+        if self.mode not in (VehicleMode.HOVER, VehicleMode.TRACKING, VehicleMode.HOLD):
+            return f"start_consensus needs the vehicle hovering, it is {self.mode.name}"
+        now = time.time()
+        if not now - 1.0 <= plan.start_unix_s <= now + 120.0:
+            return (
+                f"start_unix_s is {plan.start_unix_s - now:+.2f} s from now; "
+                "must be within [-1, 120] s"
+            )
+        follower = ConsensusFollower(plan, now)
+        await asyncio.to_thread(validate_trajectory, follower.trajectory, self.config.limits)
+        first = follower.trajectory.sample(0.0).position_ned_m
+        distance = float(np.linalg.norm(first - np.array(self.autopilot.state.position_ned_m)))
+        if distance > self.config.limits.max_start_distance_m:
+            return (
+                f"formation slot starts {distance:.2f} m from the vehicle, more than "
+                f"max_start_distance_m {self.config.limits.max_start_distance_m}"
+            )
+
+        def on_sample(sample: object) -> None:  # Zenoh's thread: decode, record, return
+            try:
+                telemetry = Telemetry.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+            except MessageError:
+                follower.table.rejected += 1
+                return
+            follower.table.record(telemetry, time.monotonic())
+
+        self._end_consensus()
+        self.bridge.follow_telemetry(follower.neighbour_ids, on_sample)
+        deadline = time.monotonic() + min(2.0, 4 * plan.stale_after_s)
+        while follower.missing(time.monotonic()) and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        missing = follower.missing(time.monotonic())
+        if missing:
+            self.bridge.follow_telemetry([], None)
+            return f"no fresh telemetry from neighbour(s) {missing}"
+        if not self.autopilot.offboard_active:
+            self._hold_here()
+            await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+        self.failsafe = ""
+        self.consensus = follower
+        self.active = ActiveTrajectory(follower.trajectory, plan.start_unix_s)
+        self.consensus_state = f"following {', '.join(map(str, follower.neighbour_ids))}"
+        self._set_mode(VehicleMode.TRACKING, f"consensus {plan.consensus_id}")
+        return ""
+
+    def _end_consensus(self) -> None:
+        if self.consensus is not None:
+            self.counters["consensus_rejected_telemetry"] = self.consensus.table.rejected
+            self.consensus = None
+            self.bridge.follow_telemetry([], None)
+
+    def _consensus_term(self) -> np.ndarray:
+        assert self.consensus is not None
+        state = self.autopilot.state
+        try:
+            term = self.consensus.term(
+                np.array(state.position_ned_m),
+                np.array(state.velocity_ned_m_s),
+                _finite_or(state.position_sample_unix_s, time.time()),
+            )
+        except ValueError:
+            # No neighbour data or a non-finite own state: fly the trajectory alone this tick;
+            # the supervision holds the vehicle if a neighbour stays silent.
+            self.counters["consensus_term_failures"] = (
+                self.counters.get("consensus_term_failures", 0) + 1
+            )
+            return np.zeros(3)
+        self.consensus.last_term = term
+        return term
+
+    def _supervise_consensus(self, now: float) -> None:
+        follower = self.consensus
+        if follower is None:
+            return
+        if self.active is None or self.active.trajectory is not follower.trajectory:
+            # Ended by a command, a failsafe or the trajectory's end.
+            done = self.mode == VehicleMode.HOVER and "done" in self.reason
+            self.consensus_state = "done" if done else f"ended: {self.reason}"
+            self._end_consensus()
+            self._status_dirty = True
+            return
+        decision = follower.stop_decision(
+            now, time.time(), np.array(self.autopilot.state.position_ned_m)
+        )
+        if decision is None:
+            return
+        self.active = None
+        self.hold_point = decision.hold_point_ned_m
+        self.counters["consensus_holds"] = self.counters.get("consensus_holds", 0) + 1
+        self.consensus_state = f"holding: {decision.reason}"
+        self._end_consensus()
+        self._set_mode(VehicleMode.HOVER, f"consensus: {decision.reason}")
 
 
 def _yaw(q: tuple[float, float, float, float]) -> float:

@@ -12,7 +12,7 @@ import contextlib
 import json
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -72,6 +72,7 @@ class VehicleBridge:
         self.vehicle_id = vehicle_id
         self.keys = keys
         self.watch = GroundStationWatch()
+        self._neighbours: list[zenoh.Subscriber[None]] = []
         self._session = zenoh.open(settings.build())
         try:
             self._telemetry = self._session.declare_publisher(
@@ -101,6 +102,7 @@ class VehicleBridge:
     def close(self) -> None:
         if self._session.is_closed():
             return
+        self.follow_telemetry([], None)
         for entity in (
             self._token,
             self._gs_alive,
@@ -134,6 +136,22 @@ class VehicleBridge:
 
     def publish_status(self, payload: bytes) -> None:
         self._status.put(payload)
+
+    def follow_telemetry(
+        self, vehicle_ids: Sequence[int], on_sample: Callable[[zenoh.Sample], None] | None
+    ) -> None:
+        """Subscribe to these vehicles' telemetry (consensus neighbours), replacing any earlier
+        subscription; ``on_sample`` runs on Zenoh's threads and must return at once."""
+        for subscriber in self._neighbours:
+            with contextlib.suppress(Exception):
+                subscriber.undeclare()
+        self._neighbours = []
+        if on_sample is None:
+            return
+        for vehicle_id in vehicle_ids:
+            self._neighbours.append(
+                self._session.declare_subscriber(self.keys.telemetry(vehicle_id), on_sample)
+            )
 
     def poll_commands(self, limit: int = 16) -> list[zenoh.Query]:
         """Queries waiting in the queryable's channel (never blocks)."""

@@ -1,0 +1,325 @@
+"""Fly a consensus mission: the leader (a vehicle, or virtual) flies the swing-free trajectory;
+every follower gets one consensus command (graph edge, b_i, gains, its formation offset, the
+leader's trajectory, the start time) and from then on synchronizes by itself from its parent's
+telemetry. The ground station only watches, and summarizes:
+
+per vehicle ``sync_error_rms_m`` (|p_i - (p_leader + d_i)| over the consensus run) and
+``sync_error_max_after_3s_m`` (its largest value from 3 s after the start), the residual swing
+and its ratio to the leader's; for the fleet ``min_separation_m`` over the whole flight.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from groundstation.consensus.leader import VirtualLeader
+from groundstation.consensus.metrics import min_separation, sync_errors
+from groundstation.consensus.spec import ConsensusSpec
+from groundstation.fleet import Fleet, FleetError
+from groundstation.link import FleetLink
+from groundstation.mission import Mission
+from groundstation.planning.dispatch import shifted
+from groundstation.runner import Progress, plan, summarize
+from vehicle.interface import (
+    Command,
+    CommandKind,
+    ConsensusNeighbour,
+    ConsensusPlan,
+    PolynomialTrajectory,
+    SampledTrajectory,
+    Trajectory,
+    VehicleMode,
+)
+
+SYNC_SETTLE_S = 3.0
+SyncHook = Callable[[int, np.ndarray, np.ndarray], None]
+
+
+def with_hold(trajectory: Trajectory, hold_s: float) -> Trajectory:
+    """The trajectory followed by ``hold_s`` at rest at its end point, so the consensus keeps
+    running (and is measured) through the hold."""
+    if hold_s <= 0.0:
+        return trajectory
+    end = trajectory.duration_s
+    if isinstance(trajectory, SampledTrajectory):
+
+        def extend(values: np.ndarray | None, rest: bool) -> np.ndarray | None:
+            if values is None:
+                return None
+            last = np.zeros_like(values[-1]) if rest else values[-1]
+            return np.concatenate([values, last[None]])
+
+        return SampledTrajectory(
+            trajectory.trajectory_id,
+            np.append(trajectory.t_s, end + hold_s),
+            np.concatenate([trajectory.position_ned_m, trajectory.position_ned_m[-1:]]),
+            extend(trajectory.velocity_ned_m_s, True),
+            extend(trajectory.acceleration_ned_m_s2, True),
+            extend(trajectory.yaw_rad, False),
+        )
+    last = trajectory.sample(end)
+    coefficients = np.zeros((1, *trajectory.coefficients.shape[1:]))
+    coefficients[0, :3, 0] = last.position_ned_m
+    if coefficients.shape[1] == 4:
+        coefficients[0, 3, 0] = last.yaw_rad
+    return PolynomialTrajectory(
+        trajectory.trajectory_id,
+        np.append(trajectory.breaks_s, end + hold_s),
+        np.concatenate([trajectory.coefficients, coefficients]),
+    )
+
+
+def consensus_plan(
+    spec: ConsensusSpec,
+    follower_id: int,
+    leader_trajectory: Trajectory,
+    start_unix_s: float,
+    consensus_id: str,
+) -> ConsensusPlan:
+    """The consensus command of one follower: its one parent on the tree (the leader: b_i = 1,
+    else a_ij = 1)."""
+    parent = spec.parents[follower_id]
+    neighbours: tuple[ConsensusNeighbour, ...] = ()
+    if parent != spec.leader_id:
+        neighbours = (ConsensusNeighbour(parent, 1.0, spec.offsets_ned_m[parent]),)
+    return ConsensusPlan(
+        consensus_id=consensus_id,
+        vehicle_id=follower_id,
+        offset_ned_m=spec.offsets_ned_m[follower_id],
+        leader_id=spec.leader_id,
+        leader_weight=1.0 if parent == spec.leader_id else 0.0,
+        neighbours=neighbours,
+        s1_m_s2=spec.s1_m_s2,
+        s2_m_s2=spec.s2_m_s2,
+        leader_max_acceleration_m_s2=spec.leader_max_acceleration_m_s2,
+        boundary_position_m=spec.boundary_position_m,
+        boundary_velocity_m_s=spec.boundary_velocity_m_s,
+        leader_trajectory=leader_trajectory,
+        start_unix_s=start_unix_s,
+        stale_after_s=spec.stale_after_s,
+    )
+
+
+def _track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
+    records = link.history(vehicle_id)
+    t = np.array([r.telemetry.sample_unix_s for r in records])
+    p = np.array([r.telemetry.position_ned_m for r in records]).reshape(-1, 3)
+    return t, p
+
+
+def _round(value: float, digits: int) -> float | None:
+    return round(value, digits) if math.isfinite(value) else None
+
+
+def run_consensus_mission(
+    mission: Mission,
+    link: FleetLink,
+    progress: Progress | None = None,
+    *,
+    on_plan: Callable[[int, Trajectory], None] | None = None,
+    on_sync: SyncHook | None = None,
+    discovery_timeout_s: float = 90.0,
+) -> dict[str, Any]:
+    """Fly ``mission`` (which has a ``[consensus]`` table); returns the summary."""
+    spec = mission.consensus
+    assert spec is not None
+    progress = progress or Progress()
+    ids = [v.id for v in mission.vehicles]
+    fleet = Fleet(link, ids)
+    stop_refresh = threading.Event()
+
+    def refresh() -> None:
+        while not stop_refresh.wait(0.2):
+            progress.vehicles = fleet.describe()
+
+    refresher = threading.Thread(target=refresh, daemon=True)
+    refresher.start()
+    virtual: VirtualLeader | None = None
+    first = time.time()
+    start = math.nan
+    summary: dict[str, Any] = {"ok": False, "mission": mission.name}
+    consensus_id = f"{mission.name}-consensus"[:64]
+    try:
+        progress.phase = "waiting for vehicles"
+        fleet.wait_present(discovery_timeout_s)
+        fleet.wait_mode([VehicleMode.IDLE], 30.0, "every vehicle ready on the ground (IDLE)")
+        first = time.time()
+        # The leader's hover point: the physical leader's own, or (virtual) the first
+        # follower's less its offset. Planned on the ground, moved to where it really is.
+        anchor = spec.leader_id if not spec.virtual else spec.followers[0]
+
+        def leader_hover() -> np.ndarray:
+            record = link.latest(anchor)
+            if record is None:
+                raise FleetError(f"vehicle {anchor}: no telemetry")
+            return np.array(record.telemetry.position_ned_m) - np.array(
+                spec.offsets_ned_m.get(anchor, (0.0, 0.0, 0.0))
+            )
+
+        progress.phase = f"planning ({mission.trajectory.method})"
+        predicted = leader_hover()
+        predicted[2] -= mission.trajectory.altitude_m
+        trajectory = plan(mission, predicted, spec.leader_id)
+        progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
+        fleet.take_off(mission.trajectory.altitude_m)
+        time.sleep(1.0)  # let the loads settle under the hover
+        progress.phase = "consensus set-up"
+        move_duration = trajectory.duration_s
+        leader_trajectory = with_hold(
+            shifted(trajectory, leader_hover() - predicted), mission.trajectory.hold_s
+        )
+        if on_plan is not None:
+            for i in ids:
+                offset = np.array(spec.offsets_ned_m[i])
+                on_plan(i, shifted(leader_trajectory, offset))
+        start = time.time() + 1.5 + 0.5 * len(ids)
+        if spec.virtual:
+            virtual = VirtualLeader(
+                spec.leader_id, leader_trajectory, start, link.telemetry_publisher(spec.leader_id)
+            )
+        else:
+            reply = link.send(
+                spec.leader_id,
+                Command(CommandKind.LOAD_TRAJECTORY, trajectory=leader_trajectory),
+                fleet.command_timeout_s,
+            )
+            if not reply.accepted:
+                raise FleetError(f"leader {spec.leader_id} rejected its trajectory: {reply.reason}")
+            reply = link.send(
+                spec.leader_id,
+                Command(
+                    CommandKind.START_TRAJECTORY,
+                    trajectory_id=leader_trajectory.trajectory_id,
+                    start_unix_s=start,
+                ),
+                fleet.command_timeout_s,
+            )
+            if not reply.accepted:
+                raise FleetError(f"leader {spec.leader_id} rejected the start: {reply.reason}")
+        for follower in spec.followers:  # parents first: a child needs its parent's telemetry
+            command = Command(
+                CommandKind.START_CONSENSUS,
+                consensus=consensus_plan(spec, follower, leader_trajectory, start, consensus_id),
+            )
+            reply = link.send(follower, command, fleet.command_timeout_s)
+            if not reply.accepted:
+                raise FleetError(f"vehicle {follower} rejected the consensus: {reply.reason}")
+        progress.phase = "flying in consensus"
+        move_end = start + move_duration
+        consensus_end = start + leader_trajectory.duration_s
+        while time.time() < consensus_end + 0.5:
+            for i in ids:
+                if fleet.mode(i) not in (VehicleMode.TRACKING, VehicleMode.HOVER):
+                    raise FleetError(f"vehicle {i} left the consensus: {fleet._reason(i)}")
+            time.sleep(0.05)
+            if time.time() > move_end:
+                progress.phase = "holding in consensus"
+        holds = {
+            i: status.consensus
+            for i in spec.followers
+            if (status := link.status(i)) is not None and status.consensus.startswith("holding")
+        }
+        progress.phase = "landing"
+        fleet.land()
+        landed = time.time()
+        summary = {
+            "ok": not holds,
+            "mission": mission.name,
+            **({"error": f"consensus holds: {holds}"} if holds else {}),
+            **_consensus_summary(
+                mission, link, virtual, start, move_end, consensus_end, first, landed, on_sync
+            ),
+        }
+    except (FleetError, ValueError, RuntimeError) as error:
+        summary = {"ok": False, "mission": mission.name, "error": str(error)}
+        progress.phase = "failed; landing"
+        try:
+            fleet.land(timeout_s=30.0)
+        except FleetError as land_error:
+            summary["land_error"] = str(land_error)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            fleet.land(timeout_s=30.0)
+        raise
+    finally:
+        if virtual is not None:
+            virtual.stop()
+        stop_refresh.set()
+        refresher.join(timeout=1.0)
+    progress.phase = "done" if summary["ok"] else "failed"
+    return summary
+
+
+def _consensus_summary(
+    mission: Mission,
+    link: FleetLink,
+    virtual: VirtualLeader | None,
+    start: float,
+    move_end: float,
+    consensus_end: float,
+    first: float,
+    landed: float,
+    on_sync: SyncHook | None,
+) -> dict[str, Any]:
+    spec = mission.consensus
+    assert spec is not None
+    ids = [v.id for v in mission.vehicles]
+    tracks = {i: _track(link, i) for i in ids}
+    if virtual is not None:
+        leader_t = np.arange(start - 1.0, consensus_end + 1.0, 0.01)
+        leader_p = np.array([virtual.trajectory.sample(t - start).position_ned_m for t in leader_t])
+    else:
+        leader_t, leader_p = tracks[spec.leader_id]
+    vehicles = []
+    leader_swing = math.nan
+    for i in ids:
+        row = summarize(link, i, start, move_end, first, landed)
+        if i == spec.leader_id:
+            row["role"] = "leader"
+            leader_swing = row["residual_swing_deg"] or math.nan
+        else:
+            row["role"] = "follower"
+            row["parent"] = spec.parents[i]
+            t, p = tracks[i]
+            window = (t >= start) & (t <= consensus_end)
+            times, errors = sync_errors(
+                t[window], p[window], leader_t, leader_p, np.array(spec.offsets_ned_m[i])
+            )
+            late = errors[times >= start + SYNC_SETTLE_S]
+            row["sync_error_rms_m"] = (
+                _round(float(np.sqrt(np.mean(errors**2))), 4) if len(errors) else None
+            )
+            row["sync_error_max_after_3s_m"] = _round(float(late.max()), 4) if len(late) else None
+            status = link.status(i)
+            row["consensus"] = status.consensus if status else ""
+            if on_sync is not None and len(times):
+                on_sync(i, times, errors)
+        vehicles.append(row)
+    for row in vehicles:
+        if row["role"] == "follower":
+            swing = row["residual_swing_deg"]
+            row["residual_swing_vs_leader"] = (
+                _round(swing / leader_swing, 3)
+                if swing is not None and math.isfinite(leader_swing) and leader_swing > 0
+                else None
+            )
+    separation, pair, when = min_separation(tracks, first, landed)
+    followers = [r for r in vehicles if r["role"] == "follower"]
+    return {
+        "leader": "virtual" if virtual is not None else spec.leader_id,
+        "vehicles": vehicles,
+        "min_separation_m": _round(separation, 3),
+        "min_separation_pair": list(pair) if pair else None,
+        "min_separation_at_s": _round(when - start, 2) if pair else None,
+        "sync_error_max_after_3s_m": _round(
+            max((r["sync_error_max_after_3s_m"] or math.inf for r in followers), default=math.nan),
+            4,
+        ),
+    }
