@@ -74,13 +74,25 @@ def main(config: StationConfig) -> dict[str, Any]:
                 thread = threading.Thread(target=refresh, daemon=True)
                 thread.start()
                 try:
-                    summary = run_mission(
-                        mission,
-                        link,
-                        progress,
-                        on_plan=on_plan,
-                        discovery_timeout_s=config.discovery_timeout_s,
-                    )
+                    if mission.consensus is not None:
+                        from groundstation.consensus.runner import run_consensus_mission
+
+                        summary = run_consensus_mission(
+                            mission,
+                            link,
+                            progress,
+                            on_plan=on_plan,
+                            on_sync=sink.log_sync_error if sink is not None else None,
+                            discovery_timeout_s=config.discovery_timeout_s,
+                        )
+                    else:
+                        summary = run_mission(
+                            mission,
+                            link,
+                            progress,
+                            on_plan=on_plan,
+                            discovery_timeout_s=config.discovery_timeout_s,
+                        )
                 except KeyboardInterrupt:
                     summary = {"ok": False, "mission": mission.name, "error": "interrupted"}
                 finally:

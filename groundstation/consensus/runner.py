@@ -107,6 +107,41 @@ def consensus_plan(
     )
 
 
+class SyncMonitor:
+    """Feeds ``on_sync`` with each follower's sync error while the fleet flies (every call to
+    ``update`` handles the samples that arrived since the last one), so Rerun shows the
+    synchronization live."""
+
+    def __init__(
+        self,
+        spec: ConsensusSpec,
+        link: FleetLink,
+        leader: Callable[[], tuple[np.ndarray, np.ndarray]],
+        on_sync: SyncHook,
+    ) -> None:
+        self.spec = spec
+        self.link = link
+        self.leader = leader
+        self.on_sync = on_sync
+        self.done_until = {i: -math.inf for i in spec.parents}
+
+    def update(self) -> None:
+        leader_t, leader_p = self.leader()
+        if len(leader_t) < 2:
+            return
+        for i, since in self.done_until.items():
+            t, p = _track(self.link, i)
+            new = (t > since) & (t <= leader_t.max())
+            if not new.any():
+                continue
+            times, errors = sync_errors(
+                t[new], p[new], leader_t, leader_p, np.array(self.spec.offsets_ned_m[i])
+            )
+            if len(times):
+                self.on_sync(i, times, errors)
+                self.done_until[i] = float(times.max())
+
+
 def _track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
     records = link.history(vehicle_id)
     t = np.array([r.telemetry.sample_unix_s for r in records])
@@ -214,13 +249,31 @@ def run_consensus_mission(
         progress.phase = "flying in consensus"
         move_end = start + move_duration
         consensus_end = start + leader_trajectory.duration_s
+        monitor = None
+        if on_sync is not None:
+
+            def leader_track() -> tuple[np.ndarray, np.ndarray]:
+                if not spec.virtual:
+                    return _track(link, spec.leader_id)
+                times = np.arange(start - 1.0, time.time(), 0.01)
+                return times, np.array(
+                    [leader_trajectory.sample(t - start).position_ned_m for t in times]
+                ).reshape(-1, 3)
+
+            monitor = SyncMonitor(spec, link, leader_track, on_sync)
+        next_sync = time.monotonic()
         while time.time() < consensus_end + 0.5:
+            if monitor is not None and time.monotonic() >= next_sync:
+                monitor.update()
+                next_sync = time.monotonic() + 0.5
             for i in ids:
                 if fleet.mode(i) not in (VehicleMode.TRACKING, VehicleMode.HOVER):
                     raise FleetError(f"vehicle {i} left the consensus: {fleet._reason(i)}")
             time.sleep(0.05)
             if time.time() > move_end:
                 progress.phase = "holding in consensus"
+        if monitor is not None:
+            monitor.update()
         holds = {
             i: status.consensus
             for i in spec.followers
@@ -234,7 +287,7 @@ def run_consensus_mission(
             "mission": mission.name,
             **({"error": f"consensus holds: {holds}"} if holds else {}),
             **_consensus_summary(
-                mission, link, virtual, start, move_end, consensus_end, first, landed, on_sync
+                mission, link, virtual, start, move_end, consensus_end, first, landed
             ),
         }
     except (FleetError, ValueError, RuntimeError) as error:
@@ -266,7 +319,6 @@ def _consensus_summary(
     consensus_end: float,
     first: float,
     landed: float,
-    on_sync: SyncHook | None,
 ) -> dict[str, Any]:
     spec = mission.consensus
     assert spec is not None
@@ -299,8 +351,6 @@ def _consensus_summary(
             row["sync_error_max_after_3s_m"] = _round(float(late.max()), 4) if len(late) else None
             status = link.status(i)
             row["consensus"] = status.consensus if status else ""
-            if on_sync is not None and len(times):
-                on_sync(i, times, errors)
         vehicles.append(row)
     for row in vehicles:
         if row["role"] == "follower":

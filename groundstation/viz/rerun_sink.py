@@ -21,7 +21,8 @@ right-handed, z-down frame), so the viewer shows -z (up) as up:
                                at most every ``FLOWN_PERIOD_S`` of sample time.
 - ``plots/vehicle{id}/...``    Scalars: ``load_angle/{phi,theta}_deg``, ``tracking_error_m``,
                                ``position/{north,east,down}_m``, ``setpoint/{north,east,down}_m``,
-                               ``latency_ms`` (arrival minus sample time).
+                               ``latency_ms`` (arrival minus sample time), and for consensus
+                               followers ``sync_error_m`` (|p_i - (p_leader + d_i)|).
 
 Time: every temporal row sits on the timestamp timeline ``sample_time``, the vehicle's own
 ``sample_unix_s``; the arrival time only enters ``latency_ms``. Missing data (no load, no
@@ -305,6 +306,27 @@ class RerunSink:
                 strip,
                 rr.CoordinateFrame(WORLD_FRAME),
                 static=True,
+            )
+
+    def log_sync_error(
+        self, vehicle_id: int, sample_unix_s: np.ndarray, sync_error_m: np.ndarray
+    ) -> None:
+        """A consensus follower's synchronization error over time ->
+        ``plots/vehicle{id}/sync_error_m`` (one column-wise send)."""
+        vehicle_id = _check_vehicle_id(vehicle_id)
+        times = np.asarray(sample_unix_s, dtype=np.float64)
+        errors = np.asarray(sync_error_m, dtype=np.float64)
+        if times.shape != errors.shape or times.ndim != 1:
+            raise ValueError(f"times {times.shape} and errors {errors.shape} must be equal 1-D")
+        keep = np.isfinite(times) & np.isfinite(errors)
+        if self._closed or not keep.any():
+            return
+        nanos = (times[keep] * 1e9).astype("datetime64[ns]")
+        for channel in self._channels:
+            channel.stream.send_columns(
+                f"{plots_path(vehicle_id)}/sync_error_m",
+                indexes=[rr.TimeColumn(TIMELINE, timestamp=nanos)],
+                columns=rr.Scalars.columns(scalars=errors[keep]),
             )
 
     def log_telemetry(self, record: TelemetryRecord) -> None:
@@ -775,6 +797,7 @@ def _blueprint(vehicle_ids: Sequence[int]) -> rrb.Blueprint:
                 series("Tracking error [m]", "tracking_error_m"),
                 rrb.Tabs(*per_axis, name="Setpoint vs state"),
                 series("Link latency [ms]", "latency_ms"),
+                series("Consensus: sync error to leader + offset [m]", "sync_error_m"),
             ),
             column_shares=[3, 2],
         ),

@@ -25,6 +25,7 @@ from vehicle.interface import (
     Command,
     CommandKind,
     CommandReply,
+    ConsensusPlan,
     Heartbeat,
     Keys,
     MessageError,
@@ -118,6 +119,12 @@ def command_of(kind: CommandKind) -> Command:
         return Command(kind, trajectory=reference_sampled())
     if kind == CommandKind.START_TRAJECTORY:
         return Command(kind, trajectory_id="ref_sampled", start_unix_s=1.7e9 + 3.0)
+    if kind == CommandKind.START_CONSENSUS:
+        plan = ConsensusPlan(
+            "formation", 2, (0.0, 2.0, 0.0), 1, 1.0, (), 2.4, 1.2, 1.0, 0.5, 1.0,
+            reference_sampled(), 1.7e9 + 3.0,
+        )  # fmt: skip
+        return Command(kind, consensus=plan)
     return Command(kind)
 
 
@@ -193,6 +200,10 @@ def assert_commands_equal(a: Command, b: Command) -> None:
         assert b.trajectory is None
     else:
         assert_trajectories_equal(a.trajectory, b.trajectory)
+    if a.consensus is None:
+        assert b.consensus is None
+    else:
+        assert b.consensus is not None and a.consensus.to_json() == b.consensus.to_json()
 
 
 # --- round trips --------------------------------------------------------------------------------
