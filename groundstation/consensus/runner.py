@@ -362,14 +362,24 @@ def _consensus_summary(
             )
     separation, pair, when = min_separation(tracks, first, landed)
     followers = [r for r in vehicles if r["role"] == "follower"]
+
+    def worst(key: str) -> float:  # a follower without the number counts as failing
+        values = [r[key] for r in followers]
+        return max((math.inf if v is None else v for v in values), default=math.nan)
+
+    worst_sync = worst("sync_error_max_after_3s_m")
+    worst_ratio = worst("residual_swing_vs_leader")
+    targets = {  # issue 8's targets, checked on this flight
+        "sync_error_max_after_3s_m<=0.05": bool(worst_sync <= 0.05),
+        "follower_residual_swing<=2x_leader": bool(virtual is None and worst_ratio <= 2.0),
+        "min_separation_m>=1": bool(separation >= 1.0),
+    }
     return {
+        "targets": targets,
         "leader": "virtual" if virtual is not None else spec.leader_id,
         "vehicles": vehicles,
         "min_separation_m": _round(separation, 3),
         "min_separation_pair": list(pair) if pair else None,
         "min_separation_at_s": _round(when - start, 2) if pair else None,
-        "sync_error_max_after_3s_m": _round(
-            max((r["sync_error_max_after_3s_m"] or math.inf for r in followers), default=math.nan),
-            4,
-        ),
+        "sync_error_max_after_3s_m": _round(worst_sync, 4),
     }
