@@ -19,9 +19,10 @@ sgn is replaced by sat(e / phi): outside the layer it is the binary law unchange
 is a linear (PD) consensus with gains s1 / phi_p and s2 / phi_v. The price: finite-time
 convergence becomes exponential inside the layer, and a persistent disturbance acceleration w
 leaves an error of about phi * w / s1 instead of zero (the sgn rejects any w < s1). Through
-PX4's cascade the layer's stiffness s1 / phi_p must also stay well below the load's pendulum frequency (4 rad/s for 0.6 m): with the shipped
-four-vehicle mission the ideal sgn threw the followers' loads to 64-83 deg, phi = 0.1 m gave
-10 deg, phi = 0.5-1.0 m about the leader's residual swing (README, consensus section).
+PX4's cascade the layer's stiffness s1 / phi_p must also stay well below the load's pendulum
+frequency (4 rad/s for 0.6 m): with the shipped four-vehicle mission the ideal sgn threw the
+followers' loads to 64-83 deg, phi = 0.1 m gave 10 deg, phi = 0.5-1.0 m about the leader's
+residual swing (README, consensus section).
 """
 
 from __future__ import annotations
