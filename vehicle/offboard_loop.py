@@ -110,7 +110,8 @@ class VehicleNode:
         self.hold_point = np.full(3, np.nan)
         self.hold_yaw = 0.0
         self.reference = np.full(3, np.nan)
-        self.consensus: ConsensusFollower | None = None  # drives self.active while it is its
+        # Set while self.active flies a consensus slot (its trajectory is the follower's).
+        self.consensus: ConsensusFollower | None = None
         self.consensus_state = ""
         self.counters = {
             "rejected_inputs": 0,
@@ -656,7 +657,11 @@ class VehicleNode:
             return f"no fresh telemetry from neighbour(s) {missing}"
         if not self.autopilot.offboard_active:
             self._hold_here()
-            await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+            try:
+                await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+            except AutopilotError:
+                self.bridge.follow_telemetry([], None)
+                raise
         self.failsafe = ""
         self.consensus = follower
         self.active = ActiveTrajectory(follower.trajectory, plan.start_unix_s)
