@@ -35,6 +35,7 @@ import numpy as np
 
 from vehicle.interface import (
     ConsensusPlan,
+    MessageError,
     PolynomialTrajectory,
     SampledTrajectory,
     Telemetry,
@@ -170,6 +171,22 @@ class NeighbourTable:
         )
         with self._lock:
             self._latest[telemetry.vehicle_id] = sample
+
+    def record_payload(
+        self, key_vehicle_id: int | None, payload: bytes, received_monotonic_s: float
+    ) -> bool:
+        """Decode and record one sample from a neighbour's telemetry key; a malformed payload,
+        or one whose vehicle id is not the key's, is counted in ``rejected`` and dropped."""
+        try:
+            telemetry = Telemetry.decode(payload)
+        except MessageError:
+            self.rejected += 1
+            return False
+        if telemetry.vehicle_id != key_vehicle_id:
+            self.rejected += 1
+            return False
+        self.record(telemetry, received_monotonic_s)
+        return True
 
     def latest(self, vehicle_id: int) -> NeighbourSample | None:
         with self._lock:

@@ -638,13 +638,14 @@ class VehicleNode:
                 f"max_start_distance_m {self.config.limits.max_start_distance_m}"
             )
 
+        keys = self.config.keys
+
         def on_sample(sample: object) -> None:  # Zenoh's thread: decode, record, return
-            try:
-                telemetry = Telemetry.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
-            except MessageError:
-                follower.table.rejected += 1
-                return
-            follower.table.record(telemetry, time.monotonic())
+            follower.table.record_payload(
+                keys.vehicle_id_of(str(sample.key_expr)),  # type: ignore[attr-defined]
+                sample.payload.to_bytes(),  # type: ignore[attr-defined]
+                time.monotonic(),
+            )
 
         self._end_consensus()
         self.bridge.follow_telemetry(follower.neighbour_ids, on_sample)
@@ -705,6 +706,9 @@ class VehicleNode:
             self._end_consensus()
             self._status_dirty = True
             return
+        if follower.table.rejected != self.counters.get("consensus_rejected_telemetry", 0):
+            self.counters["consensus_rejected_telemetry"] = follower.table.rejected
+            self._status_dirty = True
         decision = follower.stop_decision(
             now, time.time(), np.array(self.autopilot.state.position_ned_m)
         )

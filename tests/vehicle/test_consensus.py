@@ -212,3 +212,16 @@ def test_neighbour_that_stops_tracking_is_followed_into_its_hold() -> None:
     assert_allclose(decision.hold_point_ned_m, [0.7, 4.0, -1.4])  # its slot next to the parent
     # At the end of the trajectory every vehicle hovers: not a stop.
     assert follower.stop_decision(10.1, 1000.0 + 3.9, here) is None
+
+
+def test_neighbour_table_rejects_malformed_and_misattributed_samples() -> None:
+    follower = ConsensusFollower(_plan(), accepted_unix_s=999.0)
+    table = follower.table
+    good = _telemetry(2, (0.0, 2.0, -1.5)).encode()
+    assert table.record_payload(2, good, 1.0)
+    assert not table.record_payload(3, good, 1.1)  # vehicle 2's sample on vehicle 3's key
+    assert not table.record_payload(2, b"LL\x01\x01garbage", 1.2)
+    assert not table.record_payload(2, good[:-3], 1.3)
+    assert table.rejected == 3
+    latest = table.latest(2)
+    assert latest is not None and latest.received_monotonic_s == 1.0
