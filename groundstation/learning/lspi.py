@@ -1,0 +1,387 @@
+"""Online least-squares policy iteration with epsilon-greedy exploration (seed section 6.2,
+Algorithm 1), for any environment with a vector state and one scalar action.
+
+The Q-function is linear in its parameters: ``Q(x, u) = phi(x, u)^T theta`` with
+``phi(x, u) = state_basis(x) (x) psi(u_bar)``, the Kronecker product of the caller's state basis
+functions and the Chebyshev polynomials of the first kind ``psi_0..psi_degree`` (6.2) of the
+action scaled to ``u_bar = -1 + 2 (u - u_low) / (u_high - u_low)`` in [-1, 1]. So for each state,
+Q is a Chebyshev series in the action, and the greedy action is found exactly: the maximum over
+the interval is at an end point or at a real root of the derivative inside it.
+
+Learning (Algorithm 1): at every step the learner acts (with probability ``epsilon_k`` a uniform
+random action, else the greedy one; ``epsilon_k = max(floor, initial * decay^k)``), and
+``observe(x, u, r, x_next)`` accumulates
+
+    Gamma += phi(x, u) phi(x, u)^T
+    Lambda += phi(x, u) phi(x_next, h(x_next))^T
+    z += phi(x, u) r
+
+from ``Gamma_0 = beta_Gamma I``, ``Lambda_0 = 0``, ``z_0 = 0``. Every ``k_theta`` steps it solves
+the projected Bellman equation ``Gamma theta = gamma Lambda theta + z`` (LSTD-Q) and the policy
+``h`` becomes greedy in the new ``theta`` (``k_theta = 1`` is fully optimistic). The seed prints
+line 15 of Algorithm 1 without ``gamma``; with it the fixed point is the discounted Q-function
+the seed defines, as in the online LSPI of Busoniu et al., which the seed follows.
+
+``forgetting`` (default 1, the seed's algorithm) multiplies the accumulators by a factor < 1
+before each update, so samples taken under old policies fade; it helps when the state
+distribution keeps changing (a periodic reference learned for many thousands of steps).
+
+The learner is pure: no plant, no clock; its random numbers come from its own generator
+(``seed``). ``save`` writes the learner to an ``.npz`` file; ``LSPI.load(path, state_basis)``
+restores it exactly (the basis is code, so the caller passes it again; its size is checked).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.polynomial import chebyshev
+
+StateBasis = Callable[[np.ndarray], np.ndarray]
+
+FORMAT = "loadlift-lspi"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class EpsilonDecay:
+    """Exploration probability ``epsilon_k = max(floor, initial * decay**k)`` at step k."""
+
+    initial: float = 1.0
+    decay: float = 0.995
+    floor: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("initial", "floor"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"epsilon.{name} must be in [0, 1], got {value!r}")
+        if not (math.isfinite(self.decay) and 0.0 < self.decay <= 1.0):
+            raise ValueError(f"epsilon.decay must be in (0, 1], got {self.decay!r}")
+
+    def at(self, step: int) -> float:
+        return max(self.floor, self.initial * self.decay**step)
+
+
+class LSPI:
+    """Online LSPI with a Chebyshev action basis (see the module docstring).
+
+    ``state_basis(x)`` returns the state basis functions at ``x`` (a 1-D array, the same length
+    for every state; include a constant 1 for a bias). ``action_bounds`` = (u_low, u_high).
+    ``gamma`` is the discount factor, ``k_theta`` the policy-improvement interval, ``epsilon``
+    the exploration schedule (a float is the initial probability with the default decay),
+    ``beta`` the small beta_Gamma that keeps Gamma invertible.
+    """
+
+    def __init__(
+        self,
+        state_basis: StateBasis,
+        action_bounds: tuple[float, float],
+        degree: int = 2,
+        gamma: float = 0.95,
+        k_theta: int = 7,
+        epsilon: EpsilonDecay | float = 1.0,
+        beta: float = 1e-3,
+        *,
+        forgetting: float = 1.0,
+        seed: int | None = None,
+        n_state_features: int | None = None,
+    ) -> None:
+        low, high = (float(action_bounds[0]), float(action_bounds[1]))
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ValueError(f"action_bounds must be finite with low < high, got {action_bounds}")
+        if not (isinstance(degree, int) and 1 <= degree <= 12):
+            raise ValueError(f"degree must be an integer in [1, 12], got {degree!r}")
+        if not (math.isfinite(gamma) and 0.0 <= gamma < 1.0):
+            raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
+        if not (isinstance(k_theta, int) and k_theta >= 1):
+            raise ValueError(f"k_theta must be an integer >= 1, got {k_theta!r}")
+        if not (math.isfinite(beta) and beta > 0.0):
+            raise ValueError(f"beta must be finite and > 0, got {beta!r}")
+        if not (math.isfinite(forgetting) and 0.0 < forgetting <= 1.0):
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.state_basis = state_basis
+        self.action_bounds = (low, high)
+        self.degree = degree
+        self.gamma = float(gamma)
+        self.k_theta = k_theta
+        self.epsilon = epsilon if isinstance(epsilon, EpsilonDecay) else EpsilonDecay(epsilon)
+        self.beta = float(beta)
+        self.forgetting = float(forgetting)
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        if n_state_features is None:
+            n_state_features = getattr(state_basis, "size", None)
+        if n_state_features is None or int(n_state_features) < 1:
+            raise ValueError(
+                "the number of state basis functions is unknown: give the basis a `size` "
+                "attribute (as QuadraticBasis has) or pass n_state_features"
+            )
+        self.n_state_features = int(n_state_features)
+        n = self.n_features
+        self.theta = np.zeros(n)
+        self.gamma_matrix = self.beta * np.eye(n)
+        self.lambda_matrix = np.zeros((n, n))
+        self.z = np.zeros(n)
+        self.metadata: dict[str, Any] = {}  # what load() read besides the learner
+        self.steps = 0  # k
+        self.improvements = 0  # l
+        # The new sample's feature row is written into these in place (no per-step allocation).
+        self._phi = np.zeros(n)
+        self._phi_next = np.zeros(n)
+
+    # -- the Q-function ------------------------------------------------------------------
+
+    @property
+    def n_features(self) -> int:
+        return self.n_state_features * (self.degree + 1)
+
+    def _state_features(self, x: np.ndarray) -> np.ndarray:
+        values = np.asarray(self.state_basis(np.asarray(x, float)), float)
+        if values.ndim != 1 or len(values) != self.n_state_features:
+            raise ValueError(
+                f"state_basis must return {self.n_state_features} values, got shape {values.shape}"
+            )
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"the state basis is not finite at x = {x}")
+        return values
+
+    def scaled_action(self, u: float) -> float:
+        """u_bar in [-1, 1] of (6.2)."""
+        low, high = self.action_bounds
+        return -1.0 + 2.0 * (u - low) / (high - low)
+
+    def action_of(self, u_bar: float) -> float:
+        low, high = self.action_bounds
+        return low + (u_bar + 1.0) * 0.5 * (high - low)
+
+    def chebyshev(self, u_bar: float) -> np.ndarray:
+        """psi_0..psi_degree at u_bar by the recurrence (6.2)."""
+        psi = np.empty(self.degree + 1)
+        psi[0] = 1.0
+        psi[1] = u_bar
+        for j in range(1, self.degree):
+            psi[j + 1] = 2.0 * u_bar * psi[j] - psi[j - 1]
+        return psi
+
+    def features(self, x: np.ndarray, u: float, out: np.ndarray | None = None) -> np.ndarray:
+        """phi(x, u): state basis (x) Chebyshev(u_bar), state-major."""
+        state = self._state_features(x)
+        psi = self.chebyshev(self.scaled_action(float(u)))
+        if out is None:
+            return np.outer(state, psi).ravel()
+        np.multiply(state[:, None], psi[None, :], out=out.reshape(len(state), len(psi)))
+        return out
+
+    def q_value(self, x: np.ndarray, u: float) -> float:
+        return float(self.features(x, u) @ self.theta)
+
+    def action_coefficients(self, x: np.ndarray) -> np.ndarray:
+        """Chebyshev coefficients c_j(x) of Q(x, .) in u_bar: Q = sum_j c_j psi_j(u_bar)."""
+        state = self._state_features(x)
+        return state @ self.theta.reshape(self.n_state_features, self.degree + 1)
+
+    def greedy(self, x: np.ndarray) -> float:
+        """argmax_u Q(x, u) over [u_low, u_high], exactly (ties: the first candidate, which is
+        the interval's midpoint, so the untrained policy holds the middle action)."""
+        return self.action_of(_maximize_chebyshev(self.action_coefficients(x)))
+
+    # -- Algorithm 1 ---------------------------------------------------------------------
+
+    def exploration_probability(self) -> float:
+        return self.epsilon.at(self.steps)
+
+    def act(self, x: np.ndarray) -> float:
+        """Line 9: explore with probability epsilon_k (uniform over the interval), else greedy."""
+        if self.rng.random() < self.exploration_probability():
+            low, high = self.action_bounds
+            return float(self.rng.uniform(low, high))
+        return self.greedy(x)
+
+    def observe(
+        self, x: np.ndarray, u: float, r: float, x_next: np.ndarray, terminal: bool = False
+    ) -> bool:
+        """Lines 11-17 for the transition (x, u) -> x_next with reward r. ``terminal``: x_next
+        ends an episode (no value follows it). Returns True when the policy was improved."""
+        if not (math.isfinite(u) and math.isfinite(r)):
+            raise ValueError(f"observe: u and r must be finite, got u={u!r}, r={r!r}")
+        low, high = self.action_bounds
+        if not low - 1e-9 * (high - low) <= u <= high + 1e-9 * (high - low):
+            raise ValueError(f"observe: u={u!r} outside action_bounds [{low}, {high}]")
+        phi = self.features(x, u, self._phi)
+        if self.forgetting < 1.0:
+            self.gamma_matrix *= self.forgetting
+            self.lambda_matrix *= self.forgetting
+            self.z *= self.forgetting
+        self.gamma_matrix += np.outer(phi, phi)
+        self.z += r * phi
+        if not terminal:
+            phi_next = self.features(x_next, self.greedy(x_next), self._phi_next)
+            self.lambda_matrix += np.outer(phi, phi_next)
+        self.steps += 1
+        if self.steps % self.k_theta == 0:
+            self.improve()
+            return True
+        return False
+
+    def improve(self) -> None:
+        """Line 15-16: theta from Gamma theta = gamma Lambda theta + z; h greedy in theta."""
+        a = self.gamma_matrix - self.gamma * self.lambda_matrix
+        try:
+            theta = np.linalg.solve(a, self.z)
+        except np.linalg.LinAlgError:
+            theta = np.linalg.lstsq(a, self.z, rcond=None)[0]
+        if np.all(np.isfinite(theta)):
+            self.theta = theta
+            self.improvements += 1
+
+    # -- persistence ---------------------------------------------------------------------
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {
+            "action_bounds": list(self.action_bounds),
+            "degree": self.degree,
+            "gamma": self.gamma,
+            "k_theta": self.k_theta,
+            "epsilon": asdict(self.epsilon),
+            "beta": self.beta,
+            "forgetting": self.forgetting,
+            "seed": self.seed,
+            "n_state_features": self.n_state_features,
+        }
+
+    def save(self, path: Path | str, metadata: dict[str, Any] | None = None) -> None:
+        """Write theta, the accumulators, the counters, the generator and the hyperparameters
+        (plus the caller's JSON-able ``metadata``) to ``path`` (.npz)."""
+        header = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "hyperparameters": self.hyperparameters(),
+            "steps": self.steps,
+            "improvements": self.improvements,
+            "rng": self.rng.bit_generator.state,
+            "metadata": metadata or {},
+        }
+        with open(path, "wb") as file:
+            np.savez(
+                file,
+                header=np.array(json.dumps(header)),
+                theta=self.theta,
+                gamma_matrix=self.gamma_matrix,
+                lambda_matrix=self.lambda_matrix,
+                z=self.z,
+            )
+
+    @classmethod
+    def load(cls, path: Path | str, state_basis: StateBasis) -> LSPI:
+        """The learner ``save`` wrote, with ``state_basis`` (the one it was trained with)."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                header = json.loads(str(data["header"]))
+                arrays = {k: np.array(data[k], float) for k in ("theta", "gamma_matrix")}
+                arrays["lambda_matrix"] = np.array(data["lambda_matrix"], float)
+                arrays["z"] = np.array(data["z"], float)
+        except (OSError, KeyError, ValueError) as error:
+            raise ValueError(f"{path}: not a saved LSPI learner ({error})") from None
+        if header.get("format") != FORMAT or header.get("version") != FORMAT_VERSION:
+            raise ValueError(
+                f"{path}: format {header.get('format')!r} v{header.get('version')!r}, "
+                f"expected {FORMAT!r} v{FORMAT_VERSION}"
+            )
+        h = header["hyperparameters"]
+        learner = cls(
+            state_basis,
+            (h["action_bounds"][0], h["action_bounds"][1]),
+            degree=int(h["degree"]),
+            gamma=float(h["gamma"]),
+            k_theta=int(h["k_theta"]),
+            epsilon=EpsilonDecay(**h["epsilon"]),
+            beta=float(h["beta"]),
+            forgetting=float(h["forgetting"]),
+            seed=h["seed"],
+            n_state_features=int(h["n_state_features"]),
+        )
+        n = learner.n_features
+        for name, shape in (
+            ("theta", (n,)),
+            ("gamma_matrix", (n, n)),
+            ("lambda_matrix", (n, n)),
+            ("z", (n,)),
+        ):
+            if arrays[name].shape != shape:
+                raise ValueError(f"{path}: {name} has shape {arrays[name].shape}, expected {shape}")
+            if not np.all(np.isfinite(arrays[name])):
+                raise ValueError(f"{path}: {name} is not finite")
+            setattr(learner, name, arrays[name])
+        learner.steps = int(header["steps"])
+        learner.improvements = int(header["improvements"])
+        learner.rng.bit_generator.state = header["rng"]
+        learner.metadata = dict(header.get("metadata", {}))
+        size = getattr(state_basis, "size", None)
+        if size is not None and int(size) != learner.n_state_features:
+            raise ValueError(
+                f"{path}: state_basis has {size} functions, the learner was saved with "
+                f"{learner.n_state_features}"
+            )
+        return learner
+
+
+class QuadraticBasis:
+    """State basis ``[1, s_i, s_i s_j (i <= j)]`` of the scaled state ``s = x / scales``: with
+    a quadratic action part (degree 2) it represents the Q-function of any linear-quadratic
+    problem exactly. ``scales`` are the state's typical magnitudes, so every function is of
+    order one and Gamma stays well conditioned."""
+
+    def __init__(self, scales: tuple[float, ...] | list[float] | np.ndarray) -> None:
+        scale = np.asarray(scales, float)
+        if scale.ndim != 1 or len(scale) < 1 or not np.all(np.isfinite(scale) & (scale > 0)):
+            raise ValueError(f"scales must be a non-empty list of finite values > 0, got {scales}")
+        self.inverse_scales = 1.0 / scale
+        self.dimension = len(scale)
+        self._upper = np.triu_indices(self.dimension)
+        self.size = 1 + self.dimension + len(self._upper[0])
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        s = np.asarray(x, float) * self.inverse_scales
+        out = np.empty(self.size)
+        out[0] = 1.0
+        out[1 : 1 + self.dimension] = s
+        out[1 + self.dimension :] = np.outer(s, s)[self._upper]
+        return out
+
+
+def _maximize_chebyshev(c: np.ndarray) -> float:
+    """argmax over [-1, 1] of sum_j c_j T_j(s): end points and the stationary points inside."""
+    degree = len(c) - 1
+    if not np.any(c[1:]):
+        return 0.0
+    if degree == 1:
+        return 1.0 if c[1] > 0.0 else -1.0
+    candidates = [-1.0, 1.0]
+    if degree == 2:
+        # c0 + c1 s + c2 (2 s^2 - 1): stationary at s = -c1 / (4 c2).
+        if c[2] != 0.0:
+            candidates.append(-c[1] / (4.0 * c[2]))
+    elif degree == 3:
+        # d/ds: c1 + 4 c2 s + c3 (12 s^2 - 3) = 0.
+        a, b, k = 12.0 * c[3], 4.0 * c[2], c[1] - 3.0 * c[3]
+        if a == 0.0:
+            if b != 0.0:
+                candidates.append(-k / b)
+        else:
+            disc = b * b - 4.0 * a * k
+            if disc >= 0.0:
+                root = math.sqrt(disc)
+                candidates += [(-b - root) / (2.0 * a), (-b + root) / (2.0 * a)]
+    else:
+        roots = chebyshev.chebroots(chebyshev.chebder(c))
+        candidates += [float(r.real) for r in roots if abs(r.imag) < 1e-9]
+    s = np.clip(np.array(candidates), -1.0, 1.0)
+    values = chebyshev.chebval(s, c)
+    return float(s[int(np.argmax(values))])
