@@ -4,7 +4,11 @@ Algorithm 1), for any environment with a vector state and one scalar action.
 The Q-function is linear in its parameters: ``Q(x, u) = phi(x, u)^T theta`` with
 ``phi(x, u) = state_basis(x) (x) psi(u_bar)``, the Kronecker product of the caller's state basis
 functions and the Chebyshev polynomials of the first kind ``psi_0..psi_degree`` (6.2) of the
-action scaled to ``u_bar = -1 + 2 (u - u_low) / (u_high - u_low)`` in [-1, 1]. So for each state,
+action scaled to ``u_bar = -1 + 2 (u - u_low) / (u_high - u_low)`` in [-1, 1]. ``coupling``
+(optional) keeps, for each psi_j, only the first ``coupling[j]`` state functions: with the
+``QuadraticBasis`` ``[1, s, s s^T]`` and ``coupling = (all, 1 + dim, 1)`` the features are
+exactly those of a linear-quadratic Q-function (quadratic in the state, bilinear in state and
+action, quadratic in the action), about a third of the full product. So for each state,
 Q is a Chebyshev series in the action, and the greedy action is found exactly: the maximum over
 the interval is at an end point or at a real root of the derivative inside it.
 
@@ -16,7 +20,8 @@ random action, else the greedy one; ``epsilon_k = max(floor, initial * decay^k)`
     Lambda += phi(x, u) phi(x_next, h(x_next))^T
     z += phi(x, u) r
 
-from ``Gamma_0 = beta_Gamma I``, ``Lambda_0 = 0``, ``z_0 = 0``. Every ``k_theta`` steps it solves
+from ``Gamma_0 = beta_Gamma I``, ``Lambda_0 = 0``, ``z_0 = beta_Gamma theta_0`` (``theta_0 = 0`` and
+so ``z_0 = 0`` unless ``initial_theta`` gives an initial Q-function and with it h_0). Every ``k_theta`` steps it solves
 the projected Bellman equation ``Gamma theta = gamma Lambda theta + z`` (LSTD-Q) and the policy
 ``h`` becomes greedy in the new ``theta`` (``k_theta = 1`` is fully optimistic). The seed prints
 line 15 of Algorithm 1 without ``gamma``; with it the fixed point is the discounted Q-function
@@ -92,6 +97,9 @@ class LSPI:
         forgetting: float = 1.0,
         seed: int | None = None,
         n_state_features: int | None = None,
+        coupling: tuple[int, ...] | None = None,
+        initial_theta: np.ndarray | None = None,
+        replay: int = 0,
     ) -> None:
         low, high = (float(action_bounds[0]), float(action_bounds[1]))
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
@@ -114,6 +122,11 @@ class LSPI:
         self.epsilon = epsilon if isinstance(epsilon, EpsilonDecay) else EpsilonDecay(epsilon)
         self.beta = float(beta)
         self.forgetting = float(forgetting)
+        if not (isinstance(replay, int) and replay >= 0):
+            raise ValueError(f"replay must be an integer >= 0, got {replay!r}")
+        if replay and forgetting < 1.0:
+            raise ValueError("replay and forgetting < 1 exclude each other (replay forgets)")
+        self.replay = replay
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         if n_state_features is None:
@@ -124,23 +137,50 @@ class LSPI:
                 "attribute (as QuadraticBasis has) or pass n_state_features"
             )
         self.n_state_features = int(n_state_features)
+        if coupling is None:
+            coupling = (self.n_state_features,) * (degree + 1)
+        coupling = tuple(int(m) for m in coupling)
+        if len(coupling) != degree + 1 or not all(
+            1 <= m <= self.n_state_features for m in coupling
+        ):
+            raise ValueError(
+                f"coupling must give, for each of psi_0..psi_{degree}, a count in "
+                f"[1, {self.n_state_features}], got {coupling}"
+            )
+        self.coupling = coupling
+        self._offsets = np.concatenate([[0], np.cumsum(coupling)]).astype(int)
         n = self.n_features
-        self.theta = np.zeros(n)
+        if initial_theta is None:
+            self.theta = np.zeros(n)
+        else:
+            self.theta = np.array(initial_theta, float)
+            if self.theta.shape != (n,) or not np.all(np.isfinite(self.theta)):
+                raise ValueError(f"initial_theta must be {n} finite values, got {self.theta.shape}")
         self.gamma_matrix = self.beta * np.eye(n)
         self.lambda_matrix = np.zeros((n, n))
-        self.z = np.zeros(n)
+        # z_0 = beta_Gamma theta_0 makes h_0 greedy in theta_0 and the solve a ridge towards it
+        # (z_0 = 0 for the seed's theta_0 = 0), so the first, data-starved improvements stay
+        # near h_0 instead of jumping to whatever a handful of samples suggests.
+        self.z = self.beta * self.theta
         self.metadata: dict[str, Any] = {}  # what load() read besides the learner
         self.steps = 0  # k
         self.improvements = 0  # l
         # The new sample's feature row is written into these in place (no per-step allocation).
         self._phi = np.zeros(n)
         self._phi_next = np.zeros(n)
+        # replay > 0: the last `replay` samples, (phi(x, u), r, state_basis(x_next), alive).
+        window = max(replay, 0)
+        self.replay_phi = np.zeros((window, n))
+        self.replay_reward = np.zeros(window)
+        self.replay_next = np.zeros((window, self.n_state_features))
+        self.replay_alive = np.zeros(window)
+        self.replay_count = 0
 
     # -- the Q-function ------------------------------------------------------------------
 
     @property
     def n_features(self) -> int:
-        return self.n_state_features * (self.degree + 1)
+        return int(self._offsets[-1])
 
     def _state_features(self, x: np.ndarray) -> np.ndarray:
         values = np.asarray(self.state_basis(np.asarray(x, float)), float)
@@ -171,12 +211,13 @@ class LSPI:
         return psi
 
     def features(self, x: np.ndarray, u: float, out: np.ndarray | None = None) -> np.ndarray:
-        """phi(x, u): state basis (x) Chebyshev(u_bar), state-major."""
+        """phi(x, u): for each psi_j, the first coupling[j] state functions times psi_j."""
         state = self._state_features(x)
         psi = self.chebyshev(self.scaled_action(float(u)))
-        if out is None:
-            return np.outer(state, psi).ravel()
-        np.multiply(state[:, None], psi[None, :], out=out.reshape(len(state), len(psi)))
+        out = np.empty(self.n_features) if out is None else out
+        offsets = self._offsets
+        for j, m in enumerate(self.coupling):
+            np.multiply(state[:m], psi[j], out=out[offsets[j] : offsets[j + 1]])
         return out
 
     def q_value(self, x: np.ndarray, u: float) -> float:
@@ -185,7 +226,13 @@ class LSPI:
     def action_coefficients(self, x: np.ndarray) -> np.ndarray:
         """Chebyshev coefficients c_j(x) of Q(x, .) in u_bar: Q = sum_j c_j psi_j(u_bar)."""
         state = self._state_features(x)
-        return state @ self.theta.reshape(self.n_state_features, self.degree + 1)
+        offsets = self._offsets
+        return np.array(
+            [
+                state[:m] @ self.theta[offsets[j] : offsets[j + 1]]
+                for j, m in enumerate(self.coupling)
+            ]
+        )
 
     def greedy(self, x: np.ndarray) -> float:
         """argmax_u Q(x, u) over [u_low, u_high], exactly (ties: the first candidate, which is
@@ -215,6 +262,13 @@ class LSPI:
         if not low - 1e-9 * (high - low) <= u <= high + 1e-9 * (high - low):
             raise ValueError(f"observe: u={u!r} outside action_bounds [{low}, {high}]")
         phi = self.features(x, u, self._phi)
+        if self.replay:
+            self._remember(phi, r, x_next, terminal)
+            self.steps += 1
+            if self.steps % self.k_theta == 0:
+                self.improve()
+                return True
+            return False
         if self.forgetting < 1.0:
             self.gamma_matrix *= self.forgetting
             self.lambda_matrix *= self.forgetting
@@ -230,11 +284,53 @@ class LSPI:
             return True
         return False
 
+    def _remember(self, phi: np.ndarray, r: float, x_next: np.ndarray, terminal: bool) -> None:
+        slot = self.replay_count % self.replay
+        if self.replay_count >= self.replay:  # the window is full: the oldest sample leaves
+            old = self.replay_phi[slot]
+            self.gamma_matrix -= np.outer(old, old)
+            self.z -= self.replay_reward[slot] * old
+        self.replay_phi[slot] = phi
+        self.replay_reward[slot] = r
+        self.replay_next[slot] = self._state_features(x_next)
+        self.replay_alive[slot] = 0.0 if terminal else 1.0
+        self.replay_count += 1
+        self.gamma_matrix += np.outer(phi, phi)
+        self.z += r * phi
+
+    def _replayed_lambda(self) -> np.ndarray:
+        """Lambda of the stored samples, each next state scored with the current policy."""
+        count = min(self.replay_count, self.replay)
+        phi = self.replay_phi[:count]
+        state_next = self.replay_next[:count]
+        offsets = self._offsets
+        coefficients = np.column_stack(
+            [
+                state_next[:, :m] @ self.theta[offsets[j] : offsets[j + 1]]
+                for j, m in enumerate(self.coupling)
+            ]
+        )
+        u_bar = np.array([_maximize_chebyshev(c) for c in coefficients])
+        psi = np.empty((count, self.degree + 1))
+        psi[:, 0] = 1.0
+        psi[:, 1] = u_bar
+        for j in range(1, self.degree):
+            psi[:, j + 1] = 2.0 * u_bar * psi[:, j] - psi[:, j - 1]
+        psi *= self.replay_alive[:count, None]
+        phi_next = np.empty((count, self.n_features))
+        for j, m in enumerate(self.coupling):
+            phi_next[:, offsets[j] : offsets[j + 1]] = state_next[:, :m] * psi[:, j : j + 1]
+        return phi.T @ phi_next
+
     def improve(self) -> None:
-        """Line 15-16: theta from Gamma theta = gamma Lambda theta + z; h greedy in theta."""
+        """Line 15-16: theta from Gamma theta = gamma Lambda theta + z; h greedy in theta.
+        With ``replay``, Lambda is first rebuilt from the stored samples for the current
+        policy (so it evaluates h_l itself, not the mix of every policy so far)."""
+        if self.replay:
+            self.lambda_matrix = self._replayed_lambda()
         a = self.gamma_matrix - self.gamma * self.lambda_matrix
         try:
-            theta = np.linalg.solve(a, self.z)
+            theta: np.ndarray = np.linalg.solve(a, self.z)
         except np.linalg.LinAlgError:
             theta = np.linalg.lstsq(a, self.z, rcond=None)[0]
         if np.all(np.isfinite(theta)):
@@ -254,6 +350,7 @@ class LSPI:
             "forgetting": self.forgetting,
             "seed": self.seed,
             "n_state_features": self.n_state_features,
+            "coupling": list(self.coupling),
         }
 
     def save(self, path: Path | str, metadata: dict[str, Any] | None = None) -> None:
@@ -306,6 +403,7 @@ class LSPI:
             forgetting=float(h["forgetting"]),
             seed=h["seed"],
             n_state_features=int(h["n_state_features"]),
+            coupling=tuple(h["coupling"]),
         )
         n = learner.n_features
         for name, shape in (
@@ -346,6 +444,11 @@ class QuadraticBasis:
         self.dimension = len(scale)
         self._upper = np.triu_indices(self.dimension)
         self.size = 1 + self.dimension + len(self._upper[0])
+
+    def lq_coupling(self, degree: int) -> tuple[int, ...]:
+        """``coupling`` for a linear-quadratic Q-function: psi_0 with every function, psi_1
+        with the constant and the linear ones, psi_2 and up with the constant alone."""
+        return (self.size, 1 + self.dimension) + (1,) * (degree - 1)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         s = np.asarray(x, float) * self.inverse_scales
