@@ -209,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser
 
     add_plan_parser(commands)
+    from groundstation.learning.cli_learn import add_learn_parser
+
+    add_learn_parser(commands)
     analyses = add_analyze_parser(commands)
     _add_sim_link_analyses(commands, analyses)
 

@@ -251,10 +251,16 @@ def initial_theta(config: AgentConfig, basis: QuadraticBasis) -> np.ndarray:
     scale_to_bar = 1.0 / c.max_acceleration_m_s2
     e_index, v_index = 1 + 0, 1 + 6
     theta[linear + e_index] = (
-        2.0 * kappa * c.initial_speed_gain_1_s * c.initial_error_gain_1_s
-        * c.state_scales[0] * scale_to_bar
+        2.0
+        * kappa
+        * c.initial_speed_gain_1_s
+        * c.initial_error_gain_1_s
+        * c.state_scales[0]
+        * scale_to_bar
     )
-    theta[linear + v_index] = -2.0 * kappa * c.initial_speed_gain_1_s * c.state_scales[6] * scale_to_bar
+    theta[linear + v_index] = (
+        -2.0 * kappa * c.initial_speed_gain_1_s * c.state_scales[6] * scale_to_bar
+    )
     theta[linear + coupling[1]] = -kappa / 2.0
     return theta
 

@@ -61,7 +61,9 @@ class LoadReference:
         return position, velocity, acceleration
 
 
-def make_reference(kind: ReferenceKind | str, center_ned_m: tuple[float, float, float]) -> LoadReference:
+def make_reference(
+    kind: ReferenceKind | str, center_ned_m: tuple[float, float, float]
+) -> LoadReference:
     """The references the CLI flies: the line 1 m long on the north-east diagonal, 8 s per
     back-and-forth; the Lissajous figure 2 m by 1 m, 15 s per loop."""
     kind = ReferenceKind(kind)
