@@ -41,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
     from vehicle.interface import Keys
 
     try:
-        mission = load_mission(args.mission, args.vehicles)
+        mission = load_mission(args.mission, args.vehicles, args.trajectory)
     except MissionError as error:
         print(f"groundstation: mission error: {error}", file=sys.stderr)
         return 2
@@ -84,6 +84,7 @@ def _sitl(args: argparse.Namespace) -> int:
             json_output=args.json,
             logs_dir=args.logs,
             timeout_s=args.timeout_s,
+            trajectory_file=args.trajectory,
         )
     )
 
@@ -160,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--viewer", choices=["spawn", "serve", "none"], default="none", help=viewer_help
     )
     run.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
+    run.add_argument(
+        "--trajectory",
+        default=None,
+        metavar="FILE.json",
+        help="fly this saved trajectory (`loadlift learn lspi --save-trajectory`) from the "
+        "hover point instead of the mission's",
+    )
     run.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5")
     run.add_argument(
         "--zenoh-listen",
@@ -197,6 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="plant speed factor (vehicles and ground station run on wall time)",
     )
     sitl.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
+    sitl.add_argument(
+        "--trajectory",
+        default=None,
+        metavar="FILE.json",
+        help="fly this saved trajectory (`loadlift learn lspi --save-trajectory`) from the "
+        "hover point instead of the mission's",
+    )
     sitl.add_argument(
         "--logs",
         type=Path,

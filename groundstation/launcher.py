@@ -32,6 +32,7 @@ class SitlConfig:
     json_output: bool = False
     logs_dir: Path | None = None
     timeout_s: float = 600.0
+    trajectory_file: str | None = None  # a saved trajectory to fly instead of the mission's
 
 
 def _vehicle_limit_args(mission: Mission) -> list[str]:
@@ -56,7 +57,7 @@ def _vehicle_limit_args(mission: Mission) -> list[str]:
 def run_sitl(config: SitlConfig) -> int:
     """The launcher; returns the process exit code."""
     try:
-        mission = load_mission(config.mission, config.vehicles)
+        mission = load_mission(config.mission, config.vehicles, config.trajectory_file)
     except MissionError as error:
         print(f"loadlift sitl: mission error: {error}", file=sys.stderr)
         return 2
@@ -145,6 +146,8 @@ def run_sitl(config: SitlConfig) -> int:
         ]
         if config.vehicles is not None:
             station_args += ["--vehicles", str(config.vehicles)]
+        if mission.trajectory.file is not None:
+            station_args += ["--trajectory", mission.trajectory.file]
         if config.record_path is not None:
             station_args += ["--record", str(config.record_path)]
         station = spawn("groundstation", station_args, logs, to_terminal=True)

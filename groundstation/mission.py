@@ -19,7 +19,7 @@ from sim_link.autopilot.laws import ControllerKind
 from sim_link.physics.params import FixedLoad, SlungLoad
 from vehicle.interface import Limits
 
-TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead")
+TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead", "file")
 DP_MODELS = ("kinematic", "closed-loop")
 LOAD_KINDS = ("none", "fixed", "slung")
 
@@ -52,6 +52,7 @@ class TrajectorySpec:
     segment_duration_s: float
     hold_s: float
     waypoints_ned_m: tuple[tuple[float, float, float], ...]
+    file: str | None = None  # method "file": a trajectory `loadlift learn --save-trajectory` wrote
 
 
 @dataclass(frozen=True)
@@ -98,9 +99,12 @@ def resolve_mission_path(name_or_path: str) -> Path:
     return Path(str(shipped))
 
 
-def load_mission(name_or_path: str, vehicles: int | None = None) -> Mission:
+def load_mission(
+    name_or_path: str, vehicles: int | None = None, trajectory_file: str | None = None
+) -> Mission:
     """Read and validate a mission; ``vehicles`` overrides the vehicle list with ids 1..N
-    spaced as sim_link spawns them (2 m east apart)."""
+    spaced as sim_link spawns them (2 m east apart); ``trajectory_file`` flies that saved
+    trajectory (method "file") instead of the mission's."""
     path = resolve_mission_path(name_or_path)
     source = str(path)
     try:
@@ -109,6 +113,11 @@ def load_mission(name_or_path: str, vehicles: int | None = None) -> Mission:
         raise MissionError(f"{source}: not valid TOML ({error})") from None
     except OSError as error:
         raise MissionError(f"{source}: cannot read ({error.strerror})") from None
+    if trajectory_file is not None:
+        table = data.setdefault("trajectory", {})
+        if isinstance(table, dict):
+            table["method"] = "file"
+            table["file"] = str(Path(trajectory_file).resolve())
     return parse_mission(data, source, vehicles)
 
 
@@ -155,7 +164,15 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     reader.keys(
         t,
         "trajectory",
-        {"method", "altitude_m", "segment_duration_s", "hold_s", "waypoints_ned_m", "dp_model"},
+        {
+            "method",
+            "altitude_m",
+            "segment_duration_s",
+            "hold_s",
+            "waypoints_ned_m",
+            "dp_model",
+            "file",
+        },
     )
     method = t.get("method", "cubic")
     if method not in TRAJECTORY_METHODS:
@@ -178,7 +195,11 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     points = tuple(
         reader.vector(w, f"trajectory.waypoints_ned_m[{i}]") for i, w in enumerate(waypoints)
     )
+    trajectory_file = None
+    if method == "file":
+        trajectory_file = _trajectory_file(t.get("file"), source)
     trajectory = TrajectorySpec(
+        file=trajectory_file,
         method=method,
         dp_model=dp_model,
         altitude_m=reader.number(t, "trajectory.altitude_m", 1.5, low=0.3, high=100.0),
@@ -242,6 +263,25 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     return Mission(
         name, description, source, plant, trajectory, vehicle_specs, limits, tuple(obstacles)
     )
+
+
+def _trajectory_file(value: object, source: str) -> str:
+    """The saved trajectory's path (relative to the mission's folder), checked now."""
+    if not isinstance(value, str) or not value:
+        raise MissionError(
+            f"{source}: trajectory.file: method 'file' needs the path of a trajectory "
+            "`loadlift learn lspi --save-trajectory` wrote"
+        )
+    path = Path(value)
+    if not path.is_absolute():
+        path = Path(source).parent / path
+    from groundstation.learning.flown import load_trajectory_file
+
+    try:
+        load_trajectory_file(path)
+    except ValueError as error:
+        raise MissionError(f"{source}: trajectory.file: {error}") from None
+    return str(path)
 
 
 class _Reader:

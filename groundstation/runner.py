@@ -14,7 +14,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -46,6 +46,13 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
     """The vehicle's trajectory from its hover point with the mission's method; it ends at the
     last waypoint (the hold is flown as a hover after it)."""
     spec = mission.trajectory
+    trajectory_id = f"{mission.name}-v{vehicle_id}"[:64]
+    if spec.method == "file" and spec.file is not None:
+        from groundstation.learning.flown import load_trajectory_file
+
+        saved = load_trajectory_file(spec.file)  # relative to its start: move it to ours
+        moved = shifted(saved, start_ned_m - saved.position_ned_m[0])
+        return replace(moved, trajectory_id=trajectory_id)
     waypoints = [start_ned_m + np.array(w) for w in spec.waypoints_ned_m]
     load = mission.plant.make_load()
     result = plan_trajectory(
@@ -56,7 +63,7 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
         hummingbird,
         load,
         dp_model=spec.dp_model,
-        trajectory_id=f"{mission.name}-v{vehicle_id}"[:64],
+        trajectory_id=trajectory_id,
     )
     return result.trajectory
 
@@ -93,6 +100,7 @@ def summarize(
         "tracking_rms_m": _round(math.sqrt(float(np.mean(np.square(tracking)))), 4)
         if tracking
         else None,
+        "tracking_max_m": _round(max(tracking), 4) if tracking else None,
         "duration_s": _round(landed_unix_s - first_unix_s, 2),
         "failsafe_events": int(counters.get("failsafe_events", 0)),
         "rejected_inputs": int(counters.get("rejected_inputs", 0)),

@@ -52,20 +52,19 @@ class AgentConfig:
     """The learners' hyperparameters and the reward (6.6). Defaults are the CLI's."""
 
     step_s: float = 0.02
-    max_acceleration_m_s2: float = 3.0  # action bounds, +-
+    max_acceleration_m_s2: float = 2.0  # action bounds, +-
     max_speed_m_s: float = 1.5  # the velocity setpoint is clipped to +- this
     degree: int = 2  # Chebyshev degree in the action
     gamma: float = 0.95
     k_theta: int = 7
-    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(1.0, 0.99, 0.0))
-    beta: float = 1e-3
+    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(1.0, 0.99, 0.05))
+    beta: float = 1.0
     forgetting: float = 1.0
-    replay: int = 0
     # h_0 (see initial_theta): u_0 = k_a (k_e e_L - v_sp), and the curvature kappa of
     # Q_0 = -kappa (u_bar - u_bar_0)^2 that encodes it.
     initial_error_gain_1_s: float = 1.0  # k_e
     initial_speed_gain_1_s: float = 5.0  # k_a
-    initial_curvature: float = 0.05  # kappa
+    initial_curvature: float = 0.2  # kappa
     c_action: float = 0.01  # c1, per m/s^2
     c_error: float = 1.0  # c2, per m^2
     c_angle: float = 0.05  # c3, per rad^2
@@ -223,7 +222,6 @@ class LoadTrackingAgent:
                 epsilon=c.epsilon,
                 beta=c.beta,
                 forgetting=c.forgetting,
-                replay=c.replay,
                 coupling=coupling,
                 initial_theta=theta0,
                 seed=int(s.generate_state(1)[0]),
@@ -277,7 +275,8 @@ class TrackingLog:
     actions_m_s2: np.ndarray  # (K, 2) the learners' actions
     velocity_setpoint_m_s: np.ndarray  # (K, 2) what the vehicle was told
     rewards: np.ndarray  # (K, 2)
-    learner_step_s: np.ndarray  # (K, 2) act + observe time of each learner
+    learner_step_s: np.ndarray  # (K, 2) act + observe time of each learner (wall clock)
+    learner_cpu_s: np.ndarray  # (K, 2) the same in the thread's CPU time (immune to a busy host)
     initial_position_ned_m: np.ndarray  # (3,) vehicle at t = 0
 
     @property
@@ -328,11 +327,13 @@ def run_agent(
     states, _, _ = axis_states(observation, reference, 0.0, v_sp)
     dt = environment.step_s
     clock = time.perf_counter
+    cpu_clock = time.thread_time
     for k in range(steps):
         for a, learner in enumerate(agent.learners):
-            started = clock()
+            started, cpu_started = clock(), cpu_clock()
             u[a] = learner.act(states[a]) if learn else learner.greedy(states[a])
             log.learner_step_s[k, a] = clock() - started
+            log.learner_cpu_s[k, a] = cpu_clock() - cpu_started
         v_sp = np.clip(v_sp + u * dt, -config.max_speed_m_s, config.max_speed_m_s)
         observation = environment.step(v_sp, u)
         t = observation.t_s - t0
@@ -341,9 +342,10 @@ def run_agent(
             r = reward(config, float(u[a]), next_states[a], environment.cable_length_m)
             log.rewards[k, a] = r
             if learn:
-                started = clock()
+                started, cpu_started = clock(), cpu_clock()
                 learner.observe(states[a], float(u[a]), r, next_states[a])
                 log.learner_step_s[k, a] += clock() - started
+                log.learner_cpu_s[k, a] += cpu_clock() - cpu_started
         log.t_s[k] = t
         log.reference_ned_m[k] = r_position
         log.load_position_ned_m[k] = observation.load_position_ned_m
@@ -368,5 +370,6 @@ def _empty_log(steps: int, initial: np.ndarray) -> TrackingLog:
         velocity_setpoint_m_s=np.zeros((steps, 2)),
         rewards=np.zeros((steps, 2)),
         learner_step_s=np.zeros((steps, 2)),
+        learner_cpu_s=np.zeros((steps, 2)),
         initial_position_ned_m=initial,
     )

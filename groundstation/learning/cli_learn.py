@@ -163,6 +163,7 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         "load_peak_error_m": round(log.load_peak_error_m(), 4),
         "learner_step_ms": round(float(np.mean(learner_ms)), 4),
         "learner_step_ms_p99": round(float(np.percentile(learner_ms, 99)), 4),
+        "learner_step_cpu_ms": round(float(np.mean(log.learner_cpu_s)) * 1e3, 4),
         "first_window_rms_error_m": round(float(curve_rms[0]), 4),
         "improvements": agent.learners[0].improvements,
         "final_epsilon": round(agent.learners[0].exploration_probability(), 6),
@@ -192,7 +193,7 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         replay = run_agent(
             environment, reference, agent, round(seconds / config.step_s), learn=False
         )
-        learned = greedy_trajectory(replay, environment.step_s, f"lspi-{args.reference}")
+        learned = greedy_trajectory(replay, f"lspi-{args.reference}")
         try:
             save_trajectory(args.save_trajectory, learned, replay, args.reference)
         except OSError as failure:
@@ -203,6 +204,9 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
             return 1
         summary["trajectory"] = str(args.save_trajectory)
         summary["trajectory_load_rms_error_m"] = round(replay.load_rms_error_m(1.0), 4)
+        summary["trajectory_resimulated_max_deviation_m"] = round(
+            resimulated_deviation_m(learned), 4
+        )
     if args.plot is not None:
         try:
             plot_lspi(args.plot, log, curve_t, curve_rms, args.reference)
@@ -212,6 +216,27 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         summary["plot"] = str(args.plot)
     _print(summary, args.json)
     return 0
+
+
+def resimulated_deviation_m(trajectory: Any) -> float:
+    """Fly the saved trajectory on the in-process plant as the vehicle process flies one
+    (position, velocity, acceleration setpoints) and return the largest distance from the
+    path it predicts: what `loadlift sitl --trajectory` should reproduce."""
+    import numpy as np
+
+    from groundstation.planning.evaluate import InProcessPlant
+    from vehicle.interface import SampledTrajectory
+
+    moved = SampledTrajectory(
+        trajectory.trajectory_id,
+        trajectory.t_s,
+        trajectory.position_ned_m + np.array(HOVER_NED_M),
+        trajectory.velocity_ned_m_s,
+        trajectory.acceleration_ned_m_s2,
+    )
+    (flight,) = InProcessPlant().evaluate([moved], hold_s=0.0)
+    n = min(len(flight.t_s), len(moved.t_s))
+    return float(np.max(np.linalg.norm(flight.position_ned_m[:n] - moved.position_ned_m[:n], axis=1)))
 
 
 def _save_policy(path: Path, agent: Any, reference: str) -> None:

@@ -1,39 +1,41 @@
 """Online least-squares policy iteration with epsilon-greedy exploration (seed section 6.2,
 Algorithm 1), for any environment with a vector state and one scalar action.
 
-The Q-function is linear in its parameters: ``Q(x, u) = phi(x, u)^T theta`` with
-``phi(x, u) = state_basis(x) (x) psi(u_bar)``, the Kronecker product of the caller's state basis
-functions and the Chebyshev polynomials of the first kind ``psi_0..psi_degree`` (6.2) of the
-action scaled to ``u_bar = -1 + 2 (u - u_low) / (u_high - u_low)`` in [-1, 1]. ``coupling``
-(optional) keeps, for each psi_j, only the first ``coupling[j]`` state functions: with the
-``QuadraticBasis`` ``[1, s, s s^T]`` and ``coupling = (all, 1 + dim, 1)`` the features are
-exactly those of a linear-quadratic Q-function (quadratic in the state, bilinear in state and
-action, quadratic in the action), about a third of the full product. So for each state,
-Q is a Chebyshev series in the action, and the greedy action is found exactly: the maximum over
-the interval is at an end point or at a real root of the derivative inside it.
+The Q-function is linear in its parameters, ``Q(x, u) = phi(x, u)^T theta``, with
+``phi(x, u) = state_basis(x) (x) psi(u_bar)``: the product of the caller's state basis functions
+and the Chebyshev polynomials of the first kind ``psi_0..psi_degree`` (6.2) of the action scaled
+to ``u_bar = -1 + 2 (u - u_low) / (u_high - u_low)`` in [-1, 1]. ``coupling`` (optional) keeps,
+for each psi_j, only the first ``coupling[j]`` state functions: with ``QuadraticBasis``
+(``[1, s, s s^T]``) and ``QuadraticBasis.lq_coupling`` the features are exactly those of a
+linear-quadratic Q-function, about a third of the full product. For each state Q is a
+Chebyshev series in the action, so the greedy action is found exactly: the maximum over the
+interval is at an end point or at a real root of the derivative inside it.
 
-Learning (Algorithm 1): at every step the learner acts (with probability ``epsilon_k`` a uniform
-random action, else the greedy one; ``epsilon_k = max(floor, initial * decay^k)``), and
+Learning (Algorithm 1): ``act(x)`` returns, with probability ``epsilon_k`` (``EpsilonDecay``:
+``max(floor, initial * decay^k)``), a uniform random action, else the greedy one; and
 ``observe(x, u, r, x_next)`` accumulates
 
     Gamma += phi(x, u) phi(x, u)^T
     Lambda += phi(x, u) phi(x_next, h(x_next))^T
     z += phi(x, u) r
 
-from ``Gamma_0 = beta_Gamma I``, ``Lambda_0 = 0``, ``z_0 = beta_Gamma theta_0`` (``theta_0 = 0`` and
-so ``z_0 = 0`` unless ``initial_theta`` gives an initial Q-function and with it h_0). Every ``k_theta`` steps it solves
-the projected Bellman equation ``Gamma theta = gamma Lambda theta + z`` (LSTD-Q) and the policy
-``h`` becomes greedy in the new ``theta`` (``k_theta = 1`` is fully optimistic). The seed prints
-line 15 of Algorithm 1 without ``gamma``; with it the fixed point is the discounted Q-function
-the seed defines, as in the online LSPI of Busoniu et al., which the seed follows.
+from ``Gamma_0 = beta_Gamma I``, ``Lambda_0 = 0``, ``z_0 = beta_Gamma theta_0`` (``theta_0 = 0``,
+so ``z_0 = 0``, unless ``initial_theta`` gives a first Q-function and with it h_0). Every
+``k_theta`` steps it solves the projected Bellman equation ``Gamma theta = gamma Lambda theta +
+z`` (LSTD-Q) and the policy ``h`` becomes greedy in the new ``theta`` (``k_theta = 1`` is fully
+optimistic). The seed prints line 15 of Algorithm 1 without ``gamma``; with it the fixed point
+is the discounted Q-function the seed defines, as in Busoniu et al.'s online LSPI, which the
+seed follows.
 
-``forgetting`` (default 1, the seed's algorithm) multiplies the accumulators by a factor < 1
-before each update, so samples taken under old policies fade; it helps when the state
-distribution keeps changing (a periodic reference learned for many thousands of steps).
+Every sample stays in the accumulators scored with the policy of its time, so the learnt Q is
+biased by the first, poor policies (the closed-form test shows it). ``forgetting`` < 1 (default
+1, the seed's algorithm) multiplies the accumulators by that factor before each update, so old
+samples fade; with it the learner reaches the exact optimum of a linear-quadratic problem.
 
 The learner is pure: no plant, no clock; its random numbers come from its own generator
-(``seed``). ``save`` writes the learner to an ``.npz`` file; ``LSPI.load(path, state_basis)``
-restores it exactly (the basis is code, so the caller passes it again; its size is checked).
+(``seed``). ``save`` writes it to an ``.npz`` file; ``LSPI.load(path, state_basis)`` restores it
+exactly, generator included (the basis is code, so the caller passes it again; its size is
+checked).
 """
 
 from __future__ import annotations
@@ -99,7 +101,6 @@ class LSPI:
         n_state_features: int | None = None,
         coupling: tuple[int, ...] | None = None,
         initial_theta: np.ndarray | None = None,
-        replay: int = 0,
     ) -> None:
         low, high = (float(action_bounds[0]), float(action_bounds[1]))
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
@@ -122,11 +123,6 @@ class LSPI:
         self.epsilon = epsilon if isinstance(epsilon, EpsilonDecay) else EpsilonDecay(epsilon)
         self.beta = float(beta)
         self.forgetting = float(forgetting)
-        if not (isinstance(replay, int) and replay >= 0):
-            raise ValueError(f"replay must be an integer >= 0, got {replay!r}")
-        if replay and forgetting < 1.0:
-            raise ValueError("replay and forgetting < 1 exclude each other (replay forgets)")
-        self.replay = replay
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         if n_state_features is None:
@@ -156,8 +152,10 @@ class LSPI:
             self.theta = np.array(initial_theta, float)
             if self.theta.shape != (n,) or not np.all(np.isfinite(self.theta)):
                 raise ValueError(f"initial_theta must be {n} finite values, got {self.theta.shape}")
-        self.gamma_matrix = self.beta * np.eye(n)
-        self.lambda_matrix = np.zeros((n, n))
+        # [Gamma | Lambda] side by side: both grow by phi(x, u) times a row, one update.
+        self._statistics = np.zeros((n, 2 * n))
+        self._statistics[:, :n] = self.beta * np.eye(n)
+        self._right = np.zeros(2 * n)  # [phi(x, u), phi(x_next, h(x_next))]
         # z_0 = beta_Gamma theta_0 makes h_0 greedy in theta_0 and the solve a ridge towards it
         # (z_0 = 0 for the seed's theta_0 = 0), so the first, data-starved improvements stay
         # near h_0 instead of jumping to whatever a handful of samples suggests.
@@ -165,31 +163,47 @@ class LSPI:
         self.metadata: dict[str, Any] = {}  # what load() read besides the learner
         self.steps = 0  # k
         self.improvements = 0  # l
-        # The new sample's feature row is written into these in place (no per-step allocation).
-        self._phi = np.zeros(n)
-        self._phi_next = np.zeros(n)
-        # replay > 0: the last `replay` samples, (phi(x, u), r, state_basis(x_next), alive).
-        window = max(replay, 0)
-        self.replay_phi = np.zeros((window, n))
-        self.replay_reward = np.zeros(window)
-        self.replay_next = np.zeros((window, self.n_state_features))
-        self.replay_alive = np.zeros(window)
-        self.replay_count = 0
+        self._cached_state: bytes = b""
+        self._cached_features = np.zeros(self.n_state_features)
 
     # -- the Q-function ------------------------------------------------------------------
+
+    @property
+    def gamma_matrix(self) -> np.ndarray:
+        return self._statistics[:, : self.n_features]
+
+    @gamma_matrix.setter
+    def gamma_matrix(self, value: np.ndarray) -> None:
+        self._statistics[:, : self.n_features] = value
+
+    @property
+    def lambda_matrix(self) -> np.ndarray:
+        return self._statistics[:, self.n_features :]
+
+    @lambda_matrix.setter
+    def lambda_matrix(self, value: np.ndarray) -> None:
+        self._statistics[:, self.n_features :] = value
 
     @property
     def n_features(self) -> int:
         return int(self._offsets[-1])
 
     def _state_features(self, x: np.ndarray) -> np.ndarray:
-        values = np.asarray(self.state_basis(np.asarray(x, float)), float)
+        # act(x_k) and observe(x_k, ...) and the greedy h(x_k) of the step before all need the
+        # same state's functions: remember the last.
+        x = np.asarray(x, float)
+        key = x.tobytes()
+        if key == self._cached_state:
+            return self._cached_features
+        values = np.asarray(self.state_basis(x), float)
         if values.ndim != 1 or len(values) != self.n_state_features:
             raise ValueError(
                 f"state_basis must return {self.n_state_features} values, got shape {values.shape}"
             )
-        if not np.all(np.isfinite(values)):
+        if not math.isfinite(float(values.sum())):
             raise ValueError(f"the state basis is not finite at x = {x}")
+        self._cached_state = key
+        self._cached_features = values
         return values
 
     def scaled_action(self, u: float) -> float:
@@ -261,73 +275,26 @@ class LSPI:
         low, high = self.action_bounds
         if not low - 1e-9 * (high - low) <= u <= high + 1e-9 * (high - low):
             raise ValueError(f"observe: u={u!r} outside action_bounds [{low}, {high}]")
-        phi = self.features(x, u, self._phi)
-        if self.replay:
-            self._remember(phi, r, x_next, terminal)
-            self.steps += 1
-            if self.steps % self.k_theta == 0:
-                self.improve()
-                return True
-            return False
+        n = self.n_features
+        right = self._right
+        phi = self.features(x, u, right[:n])
+        if terminal:
+            right[n:] = 0.0
+        else:
+            self.features(x_next, self.greedy(x_next), right[n:])
         if self.forgetting < 1.0:
-            self.gamma_matrix *= self.forgetting
-            self.lambda_matrix *= self.forgetting
+            self._statistics *= self.forgetting
             self.z *= self.forgetting
-        self.gamma_matrix += np.outer(phi, phi)
+        self._statistics += phi[:, None] * right
         self.z += r * phi
-        if not terminal:
-            phi_next = self.features(x_next, self.greedy(x_next), self._phi_next)
-            self.lambda_matrix += np.outer(phi, phi_next)
         self.steps += 1
         if self.steps % self.k_theta == 0:
             self.improve()
             return True
         return False
 
-    def _remember(self, phi: np.ndarray, r: float, x_next: np.ndarray, terminal: bool) -> None:
-        slot = self.replay_count % self.replay
-        if self.replay_count >= self.replay:  # the window is full: the oldest sample leaves
-            old = self.replay_phi[slot]
-            self.gamma_matrix -= np.outer(old, old)
-            self.z -= self.replay_reward[slot] * old
-        self.replay_phi[slot] = phi
-        self.replay_reward[slot] = r
-        self.replay_next[slot] = self._state_features(x_next)
-        self.replay_alive[slot] = 0.0 if terminal else 1.0
-        self.replay_count += 1
-        self.gamma_matrix += np.outer(phi, phi)
-        self.z += r * phi
-
-    def _replayed_lambda(self) -> np.ndarray:
-        """Lambda of the stored samples, each next state scored with the current policy."""
-        count = min(self.replay_count, self.replay)
-        phi = self.replay_phi[:count]
-        state_next = self.replay_next[:count]
-        offsets = self._offsets
-        coefficients = np.column_stack(
-            [
-                state_next[:, :m] @ self.theta[offsets[j] : offsets[j + 1]]
-                for j, m in enumerate(self.coupling)
-            ]
-        )
-        u_bar = np.array([_maximize_chebyshev(c) for c in coefficients])
-        psi = np.empty((count, self.degree + 1))
-        psi[:, 0] = 1.0
-        psi[:, 1] = u_bar
-        for j in range(1, self.degree):
-            psi[:, j + 1] = 2.0 * u_bar * psi[:, j] - psi[:, j - 1]
-        psi *= self.replay_alive[:count, None]
-        phi_next = np.empty((count, self.n_features))
-        for j, m in enumerate(self.coupling):
-            phi_next[:, offsets[j] : offsets[j + 1]] = state_next[:, :m] * psi[:, j : j + 1]
-        return phi.T @ phi_next
-
     def improve(self) -> None:
-        """Line 15-16: theta from Gamma theta = gamma Lambda theta + z; h greedy in theta.
-        With ``replay``, Lambda is first rebuilt from the stored samples for the current
-        policy (so it evaluates h_l itself, not the mix of every policy so far)."""
-        if self.replay:
-            self.lambda_matrix = self._replayed_lambda()
+        """Line 15-16: theta from Gamma theta = gamma Lambda theta + z; h greedy in theta."""
         a = self.gamma_matrix - self.gamma * self.lambda_matrix
         try:
             theta: np.ndarray = np.linalg.solve(a, self.z)
@@ -442,8 +409,8 @@ class QuadraticBasis:
             raise ValueError(f"scales must be a non-empty list of finite values > 0, got {scales}")
         self.inverse_scales = 1.0 / scale
         self.dimension = len(scale)
-        self._upper = np.triu_indices(self.dimension)
-        self.size = 1 + self.dimension + len(self._upper[0])
+        self._rows, self._columns = np.triu_indices(self.dimension)
+        self.size = 1 + self.dimension + len(self._rows)
 
     def lq_coupling(self, degree: int) -> tuple[int, ...]:
         """``coupling`` for a linear-quadratic Q-function: psi_0 with every function, psi_1
@@ -455,25 +422,34 @@ class QuadraticBasis:
         out = np.empty(self.size)
         out[0] = 1.0
         out[1 : 1 + self.dimension] = s
-        out[1 + self.dimension :] = np.outer(s, s)[self._upper]
+        np.multiply(s[self._rows], s[self._columns], out=out[1 + self.dimension :])
         return out
 
 
 def _maximize_chebyshev(c: np.ndarray) -> float:
     """argmax over [-1, 1] of sum_j c_j T_j(s): end points and the stationary points inside."""
     degree = len(c) - 1
-    if not np.any(c[1:]):
+    if degree > 3:
+        if not np.any(c[1:]):
+            return 0.0
+        roots = chebyshev.chebroots(chebyshev.chebder(c))
+        inside = [float(r.real) for r in roots if abs(r.imag) < 1e-9 and -1.0 < r.real < 1.0]
+        points = np.array([-1.0, 1.0, *inside])
+        return float(points[int(np.argmax(chebyshev.chebval(points, c)))])
+    # Low degrees (every step of a learner calls this twice): closed forms in plain floats.
+    c0, c1 = float(c[0]), float(c[1])
+    c2 = float(c[2]) if degree >= 2 else 0.0
+    c3 = float(c[3]) if degree >= 3 else 0.0
+    if c1 == 0.0 and c2 == 0.0 and c3 == 0.0:
         return 0.0
-    if degree == 1:
-        return 1.0 if c[1] > 0.0 else -1.0
     candidates = [-1.0, 1.0]
     if degree == 2:
         # c0 + c1 s + c2 (2 s^2 - 1): stationary at s = -c1 / (4 c2).
-        if c[2] != 0.0:
-            candidates.append(-c[1] / (4.0 * c[2]))
+        if c2 != 0.0:
+            candidates.append(-c1 / (4.0 * c2))
     elif degree == 3:
-        # d/ds: c1 + 4 c2 s + c3 (12 s^2 - 3) = 0.
-        a, b, k = 12.0 * c[3], 4.0 * c[2], c[1] - 3.0 * c[3]
+        # d/ds of c0 + c1 s + c2 (2 s^2 - 1) + c3 (4 s^3 - 3 s): 12 c3 s^2 + 4 c2 s + c1 - 3 c3.
+        a, b, k = 12.0 * c3, 4.0 * c2, c1 - 3.0 * c3
         if a == 0.0:
             if b != 0.0:
                 candidates.append(-k / b)
@@ -482,9 +458,10 @@ def _maximize_chebyshev(c: np.ndarray) -> float:
             if disc >= 0.0:
                 root = math.sqrt(disc)
                 candidates += [(-b - root) / (2.0 * a), (-b + root) / (2.0 * a)]
-    else:
-        roots = chebyshev.chebroots(chebyshev.chebder(c))
-        candidates += [float(r.real) for r in roots if abs(r.imag) < 1e-9]
-    s = np.clip(np.array(candidates), -1.0, 1.0)
-    values = chebyshev.chebval(s, c)
-    return float(s[int(np.argmax(values))])
+    best_s, best_q = 0.0, -math.inf
+    for candidate in candidates:
+        u = min(1.0, max(-1.0, candidate))
+        q = c0 + c1 * u + c2 * (2.0 * u * u - 1.0) + c3 * (4.0 * u**3 - 3.0 * u)
+        if q > best_q:
+            best_s, best_q = u, q
+    return best_s
