@@ -2,11 +2,14 @@
 horizontal axis, each adding its action to the hovering vehicle's reference, so that the
 suspended load, not the vehicle, follows a reference.
 
-Per axis a (north, east) and step k (``step_s``, 50 Hz as in the seed):
+Per axis a (north, east) and step k (``step_s``, 20 Hz by default; the seed learned at 50 Hz):
 
 - action u [m/s^2], in [-max_acceleration, max_acceleration]: the rate of change of the
-  velocity added to the hover reference, ``v_sp += u dt``, clipped to ``max_speed``; the
-  vehicle flies the velocity setpoint ``v_sp`` with ``u`` as acceleration feed-forward.
+  velocity added to the hover reference, ``v_sp = v_sp (1 - dt / velocity_leak) + u dt``,
+  clipped to ``max_speed``; the vehicle flies the velocity setpoint ``v_sp`` with ``u`` as
+  acceleration feed-forward. The leak keeps uniform random exploration from random-walking
+  the vehicle metres away before the first useful policy (it is part of the dynamics the
+  learner sees: v_sp is in the state).
   Altitude and yaw keep the hover reference (position hold). Why not the velocity itself: an
   action held for one 20 ms step barely moves the load, so the learned Q-function is nearly
   flat in it and its maximum is noise (its curvature came out ~1e-3 of the reward scale, the
@@ -20,9 +23,12 @@ Per axis a (north, east) and step k (``step_s``, 50 Hz as in the seed):
 - reward (6.6): ``r = -c1 |u| - c2 e_L^2 - c3 theta_L^2`` with theta_L = asin(w / l), the
   swing angle on that axis in the world frame, all after the step.
 
+The first policy h_0 is not the seed's zero Q-function but ``initial_theta``: steer the
+velocity setpoint towards the load's error, nothing more (see there for why).
+
 The agent talks to a ``TrackingEnvironment``: ``PlantEnvironment`` is the in-process sim_link
-plant (quadrotor, slung load, PX4-like cascade) stepped as fast as it goes; a live vehicle
-through the stack implements the same protocol at its real rate.
+plant (quadrotor, slung load, PX4-like cascade) stepped as fast as it goes. A live vehicle
+through the stack could implement the same protocol at its real rate; that is not written yet.
 """
 
 from __future__ import annotations
@@ -51,13 +57,16 @@ HOVER_NED_M = (0.0, 0.0, -1.5)
 class AgentConfig:
     """The learners' hyperparameters and the reward (6.6). Defaults are the CLI's."""
 
-    step_s: float = 0.02
+    step_s: float = 0.05  # 20 Hz: at 50 Hz one step's action barely shapes Q (see the README)
     max_acceleration_m_s2: float = 2.0  # action bounds, +-
     max_speed_m_s: float = 1.5  # the velocity setpoint is clipped to +- this
+    # The velocity setpoint decays towards zero with this time constant (inf: it does not), so
+    # random exploration does not random-walk the vehicle away.
+    velocity_leak_s: float = 2.0
     degree: int = 2  # Chebyshev degree in the action
     gamma: float = 0.95
     k_theta: int = 7
-    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(1.0, 0.99, 0.05))
+    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(1.0, 0.995, 0.05))
     beta: float = 1.0
     forgetting: float = 1.0
     # h_0 (see initial_theta): u_0 = k_a (k_e e_L - v_sp), and the curvature kappa of
@@ -82,6 +91,8 @@ class AgentConfig:
             raise ValueError(
                 f"max_acceleration_m_s2 must be in (0, 10], got {self.max_acceleration_m_s2!r}"
             )
+        if not self.velocity_leak_s > 0.0:
+            raise ValueError(f"velocity_leak_s must be > 0, got {self.velocity_leak_s!r}")
         for name in ("c_action", "c_error", "c_angle"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -125,7 +136,7 @@ class PlantEnvironment:
         self,
         params: QuadrotorParams = hummingbird,
         load: SlungLoad = REFERENCE_SLUNG_LOAD,
-        step_s: float = 0.02,
+        step_s: float = 0.05,
         hover_ned_m: tuple[float, float, float] = HOVER_NED_M,
         controller: str = "cascade",
     ) -> None:
@@ -326,6 +337,7 @@ def run_agent(
     v_sp = np.zeros(2)
     states, _, _ = axis_states(observation, reference, 0.0, v_sp)
     dt = environment.step_s
+    leak = max(0.0, 1.0 - dt / config.velocity_leak_s)
     clock = time.perf_counter
     cpu_clock = time.thread_time
     for k in range(steps):
@@ -334,7 +346,7 @@ def run_agent(
             u[a] = learner.act(states[a]) if learn else learner.greedy(states[a])
             log.learner_step_s[k, a] = clock() - started
             log.learner_cpu_s[k, a] = cpu_clock() - cpu_started
-        v_sp = np.clip(v_sp + u * dt, -config.max_speed_m_s, config.max_speed_m_s)
+        v_sp = np.clip(v_sp * leak + u * dt, -config.max_speed_m_s, config.max_speed_m_s)
         observation = environment.step(v_sp, u)
         t = observation.t_s - t0
         next_states, _, r_position = axis_states(observation, reference, t, v_sp)

@@ -45,6 +45,12 @@ def add_learn_parser(subparsers: Any) -> None:
     lspi.add_argument("--seed", type=int, default=0, help="the learners' random generator")
     lspi.add_argument("--gamma", type=float, default=None, help="discount factor (AgentConfig)")
     lspi.add_argument("--k-theta", type=int, default=7, help="policy improvement interval")
+    lspi.add_argument(
+        "--step-s",
+        type=float,
+        default=None,
+        help="learner step (AgentConfig: 0.05 s; the seed's 50 Hz is 0.02)",
+    )
     lspi.add_argument("--plot", type=Path, default=None, metavar="PATH.png")
     lspi.add_argument(
         "--save-policy", type=Path, default=None, metavar="PATH.npz", help="both learners"
@@ -123,6 +129,8 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         overrides: dict[str, Any] = {"k_theta": args.k_theta}
         if args.gamma is not None:
             overrides["gamma"] = args.gamma
+        if args.step_s is not None:
+            overrides["step_s"] = args.step_s
         config = AgentConfig(**overrides)
         agent = LoadTrackingAgent(config, seed=args.seed)
     except ValueError as failure:
@@ -235,8 +243,9 @@ def resimulated_deviation_m(trajectory: Any) -> float:
         trajectory.acceleration_ned_m_s2,
     )
     (flight,) = InProcessPlant().evaluate([moved], hold_s=0.0)
-    n = min(len(flight.t_s), len(moved.t_s))
-    return float(np.max(np.linalg.norm(flight.position_ned_m[:n] - moved.position_ned_m[:n], axis=1)))
+    moving = flight.t_s <= moved.duration_s
+    predicted = np.array([moved.sample(float(t)).position_ned_m for t in flight.t_s[moving]])
+    return float(np.max(np.linalg.norm(flight.position_ned_m[moving] - predicted, axis=1)))
 
 
 def _save_policy(path: Path, agent: Any, reference: str) -> None:

@@ -25,23 +25,21 @@ FORMAT = "loadlift-learned-trajectory"
 
 
 def greedy_trajectory(log: TrackingLog, trajectory_id: str) -> SampledTrajectory:
-    """The vehicle's path in ``log`` from its start (t = 0), relative to it, with the
-    velocity setpoints and accelerations the agent commanded as the feed-forward.
+    """The vehicle's path in ``log`` from its start (t = 0), relative to it, with its own
+    velocity and acceleration as the feed-forward.
 
-    Flown as position + velocity + acceleration setpoints, a vehicle that is where the
-    simulation had it gets exactly the commands the agent gave there (the position term is
-    zero), so it repeats the path; the position term only pulls it back when it strays.
+    A vehicle flying it (position + velocity + acceleration setpoints) is asked for the
+    acceleration the simulated one had, so it repeats the path up to its attitude lag; the
+    position and velocity terms only pull it back when it strays. (The velocity setpoints
+    the agent commanded would reproduce the path more exactly, but they do not match the
+    positions, and the cubic interpolation between samples then implies accelerations
+    above the vehicle's limits, which it rightly refuses.)
     """
     start = log.initial_position_ned_m
     t = np.concatenate([[0.0], log.t_s])
     position = np.vstack([start, log.position_ned_m]) - start
-    steps = len(log.t_s)
-    velocity = np.zeros((steps + 1, 3))
-    acceleration = np.zeros((steps + 1, 3))
-    # Sample k holds over [t_k, t_k+1): the command of step k; the last sample ends at rest.
-    velocity[:steps, :2] = log.velocity_setpoint_m_s
-    velocity[steps, :2] = log.velocity_setpoint_m_s[-1]
-    acceleration[:steps, :2] = log.actions_m_s2
+    velocity = np.vstack([np.zeros(3), log.velocity_ned_m_s])
+    acceleration = np.gradient(velocity, t, axis=0)
     return SampledTrajectory(trajectory_id[:64], t, position, velocity, acceleration)
 
 
