@@ -58,7 +58,7 @@ def test_agent_state_and_reward_on_the_plant() -> None:
     environment = PlantEnvironment(step_s=0.02)
     observation = environment.reset()
     reference = make_reference("line", CENTER)
-    states, error, _ = axis_states(observation, reference, 0.0, np.zeros(2))
+    states, _, _ = axis_states(observation, reference, 0.0, np.zeros(2))
     np.testing.assert_allclose(states[:, 0], 0.0, atol=1e-9)  # starts on the reference
     np.testing.assert_allclose(states[:, 2:4], 0.0, atol=1e-9)
     assert states[0, 4] == pytest.approx(0.5 / np.sqrt(2) * 2 * np.pi / 8.0)
@@ -140,7 +140,7 @@ def test_missions_fly_saved_trajectories(tmp_path: Path) -> None:
 
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "something else"}))
-    with pytest.raises(MissionError, match="trajectory.file: .*bad.json: format"):
+    with pytest.raises(MissionError, match=r"trajectory\.file: .*bad\.json: format"):
         load_mission("default", trajectory_file=str(bad))
-    with pytest.raises(MissionError, match="trajectory.file: .*cannot read"):
+    with pytest.raises(MissionError, match=r"trajectory\.file: .*cannot read"):
         load_mission("default", trajectory_file=str(tmp_path / "missing.json"))
