@@ -215,6 +215,7 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         summary["trajectory_resimulated_max_deviation_m"] = round(
             resimulated_deviation_m(learned), 4
         )
+        summary["trajectory_limits_error"] = _limits_error(learned)
     if args.plot is not None:
         try:
             plot_lspi(args.plot, log, curve_t, curve_rms, args.reference)
@@ -246,6 +247,27 @@ def resimulated_deviation_m(trajectory: Any) -> float:
     moving = flight.t_s <= moved.duration_s
     predicted = np.array([moved.sample(float(t)).position_ned_m for t in flight.t_s[moving]])
     return float(np.max(np.linalg.norm(flight.position_ned_m[moving] - predicted, axis=1)))
+
+
+def _limits_error(trajectory: Any) -> str | None:
+    """Why a vehicle with the default limits would refuse the trajectory (None: it would not)."""
+    import numpy as np
+
+    from vehicle.interface import Limits, MessageError, SampledTrajectory
+    from vehicle.safety import validate_trajectory
+
+    hovering = SampledTrajectory(
+        trajectory.trajectory_id,
+        trajectory.t_s,
+        trajectory.position_ned_m + np.array(HOVER_NED_M),
+        trajectory.velocity_ned_m_s,
+        trajectory.acceleration_ned_m_s2,
+    )
+    try:
+        validate_trajectory(hovering, Limits())
+    except MessageError as error:
+        return str(error)
+    return None
 
 
 def _save_policy(path: Path, agent: Any, reference: str) -> None:

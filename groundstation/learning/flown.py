@@ -22,6 +22,7 @@ from groundstation.learning.agent import TrackingLog
 from vehicle.interface import MessageError, SampledTrajectory, trajectory_from_json
 
 FORMAT = "loadlift-learned-trajectory"
+BRAKE_M_S2 = 1.0
 
 
 def greedy_trajectory(log: TrackingLog, trajectory_id: str) -> SampledTrajectory:
@@ -40,6 +41,24 @@ def greedy_trajectory(log: TrackingLog, trajectory_id: str) -> SampledTrajectory
     position = np.vstack([start, log.position_ned_m]) - start
     velocity = np.vstack([np.zeros(3), log.velocity_ned_m_s])
     acceleration = np.gradient(velocity, t, axis=0)
+    # The learnt path ends moving, and a trajectory holds its last point: brake to rest at
+    # BRAKE_M_S2 along the last velocity, so the vehicle is not asked to stop at once.
+    step = float(t[-1] - t[-2])
+    v_end = velocity[-1].copy()
+    speed = float(np.linalg.norm(v_end))
+    if speed > 1e-6:
+        direction = v_end / speed
+        braking_s = speed / BRAKE_M_S2
+        n = max(2, int(np.ceil(braking_s / step)))
+        tau = np.linspace(0.0, braking_s, n + 1)[1:]
+        along = speed * tau - 0.5 * BRAKE_M_S2 * tau**2
+        t = np.concatenate([t, t[-1] + tau])
+        position = np.vstack([position, position[-1] + along[:, None] * direction])
+        velocity = np.vstack([velocity, (speed - BRAKE_M_S2 * tau)[:, None] * direction])
+        velocity[-1] = 0.0
+        acceleration[-1] = -BRAKE_M_S2 * direction
+        acceleration = np.vstack([acceleration, np.tile(-BRAKE_M_S2 * direction, (n, 1))])
+        acceleration[-1] = 0.0
     return SampledTrajectory(trajectory_id[:64], t, position, velocity, acceleration)
 
 

@@ -98,8 +98,10 @@ def test_learn_lspi_cli_writes_policy_trajectory_and_plot(
     learner = LSPI.load(tmp_path / "p.north.npz", QuadraticBasis(AgentConfig().state_scales))
     assert learner.steps == 60 and learner.metadata["axis"] == "north"
     trajectory = load_trajectory_file(tmp_path / "t.json")
-    assert trajectory.duration_s == pytest.approx(2.0)
+    assert 2.0 <= trajectory.duration_s <= 4.0  # the learnt 2 s and the braking to rest
     np.testing.assert_allclose(trajectory.position_ned_m[0], 0.0)
+    np.testing.assert_allclose(trajectory.velocity_ned_m_s[-1], 0.0)
+    assert summary["trajectory_limits_error"] is None
     # Flown again in-process as the vehicle process flies it, it repeats the predicted path.
     assert summary["trajectory_resimulated_max_deviation_m"] < 0.15  # the bound
 
@@ -135,7 +137,7 @@ def test_missions_fly_saved_trajectories(tmp_path: Path) -> None:
     start = np.array([1.0, 2.0, -1.5])
     trajectory = plan(mission, start, 1)
     np.testing.assert_allclose(trajectory.sample(0.0).position_ned_m, start)
-    assert trajectory.duration_s == pytest.approx(50 * environment.step_s)
+    assert trajectory.duration_s >= 50 * environment.step_s
     assert trajectory.trajectory_id == "default-v1"
 
     bad = tmp_path / "bad.json"
