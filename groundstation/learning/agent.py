@@ -73,6 +73,7 @@ class AgentConfig:
     # Q_0 = -kappa (u_bar - u_bar_0)^2 that encodes it.
     initial_error_gain_1_s: float = 1.0  # k_e
     initial_speed_gain_1_s: float = 5.0  # k_a
+    initial_feedforward: float = 0.0  # k_r: h_0 also follows this fraction of r'
     initial_curvature: float = 0.2  # kappa
     c_action: float = 0.01  # c1, per m/s^2
     c_error: float = 1.0  # c2, per m^2
@@ -270,6 +271,10 @@ def initial_theta(config: AgentConfig, basis: QuadraticBasis) -> np.ndarray:
     theta[linear + v_index] = (
         -2.0 * kappa * c.initial_speed_gain_1_s * c.state_scales[6] * scale_to_bar
     )
+    # k_r r' on the reference velocity (index 1 + 4).
+    theta[linear + 1 + 4] = (
+        2.0 * kappa * c.initial_speed_gain_1_s * c.initial_feedforward * c.state_scales[4]
+    ) * scale_to_bar
     theta[linear + coupling[1]] = -kappa / 2.0
     return theta
 
