@@ -32,7 +32,7 @@ def add_learn_parser(subparsers: Any) -> None:
             "Learn online, in-process against the plant as fast as it runs: one LSPI learner "
             "per horizontal axis adds its action to the hovering vehicle's reference so that "
             "the load follows REFERENCE. Prints the load's RMS and peak error over the last "
-            "20%% of the steps and the learner's time per step."
+            "20% of the steps and the learner's time per step."
         ),
     )
     lspi.add_argument("--reference", choices=["line", "lissajous"], default="line")
@@ -40,10 +40,12 @@ def add_learn_parser(subparsers: Any) -> None:
         "--steps",
         type=int,
         default=None,
-        help="learning steps of 20 ms (line 800, lissajous 10000)",
+        help="learning steps of --step-s (line 800, lissajous 10000)",
     )
     lspi.add_argument("--seed", type=int, default=0, help="the learners' random generator")
-    lspi.add_argument("--gamma", type=float, default=None, help="discount factor (AgentConfig)")
+    lspi.add_argument(
+        "--gamma", type=float, default=None, help="discount factor (AgentConfig: 0.95)"
+    )
     lspi.add_argument("--k-theta", type=int, default=7, help="policy improvement interval")
     lspi.add_argument(
         "--step-s",
@@ -317,6 +319,7 @@ def run_learn_nelder_mead(args: argparse.Namespace) -> int:
         "reference": args.reference,
         "load_rms_error_m": round(result.load_rms_error_m, 4),
         "initial_load_rms_error_m": round(result.initial_load_rms_error_m, 4),
+        "load_rms_error_last_20pct_m": round(result.load_rms_error_last_fifth_m, 4),
         "cost_m2": result.cost,
         "initial_cost_m2": result.initial_cost,
         "iterations": result.iterations,

@@ -57,6 +57,13 @@ class TrackingResult:
         return float(np.sqrt(np.mean(self.load_error_m**2)))
 
     @property
+    def load_rms_error_last_fifth_m(self) -> float:
+        """Over the last 20 % of the period (the start includes the load at rest while its
+        reference already moves at full speed)."""
+        tail = self.load_error_m[-max(1, len(self.load_error_m) // 5) :]
+        return float(np.sqrt(np.mean(tail**2)))
+
+    @property
     def initial_load_rms_error_m(self) -> float:
         return float(np.sqrt(np.mean(self.initial_load_error_m**2)))
 
