@@ -57,7 +57,9 @@ HOVER_NED_M = (0.0, 0.0, -1.5)
 class AgentConfig:
     """The learners' hyperparameters and the reward (6.6). Defaults are the CLI's."""
 
-    step_s: float = 0.05  # 20 Hz: at 50 Hz one step's action barely shapes Q (see the README)
+    # 20 Hz: at the seed's 50 Hz one step's action shapes Q less and no seed learnt the line
+    # within 800 steps (README, "Load trajectory tracking").
+    step_s: float = 0.05
     max_acceleration_m_s2: float = 2.0  # action bounds, +-
     max_speed_m_s: float = 1.5  # the velocity setpoint is clipped to +- this
     # The velocity setpoint decays towards zero with this time constant (inf: it does not), so
@@ -78,7 +80,7 @@ class AgentConfig:
     c_action: float = 0.01  # c1, per m/s^2
     c_error: float = 1.0  # c2, per m^2
     c_angle: float = 0.05  # c3, per rad^2
-    # Typical magnitudes of [e_L, e_L', w, w', r', r''] (m, m/s, m, m/s, m/s, m/s^2).
+    # Typical magnitudes of [e_L, e_L', w, w', r', r'', v_sp] (m, m/s, m, m/s, m/s, m/s^2, m/s).
     state_scales: tuple[float, ...] = (0.2, 0.5, 0.1, 0.3, 0.5, 0.5, 0.5)
 
     def __post_init__(self) -> None:
