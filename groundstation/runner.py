@@ -14,7 +14,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -48,6 +48,12 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
     spec = mission.trajectory
     load = mission.plant.make_load()
     trajectory_id = f"{mission.name}-v{vehicle_id}"[:64]
+    if spec.method == "file" and spec.file is not None:
+        from groundstation.learning.flown import load_trajectory_file
+
+        saved = load_trajectory_file(spec.file)  # relative to its start: move it to ours
+        moved = shifted(saved, start_ned_m - saved.position_ned_m[0])
+        return replace(moved, trajectory_id=trajectory_id)
     if spec.method == "navigate":
         from groundstation.planning.navigation import plan_mission
 
@@ -98,6 +104,7 @@ def summarize(
         "tracking_rms_m": _round(math.sqrt(float(np.mean(np.square(tracking)))), 4)
         if tracking
         else None,
+        "tracking_max_m": _round(max(tracking), 4) if tracking else None,
         "duration_s": _round(landed_unix_s - first_unix_s, 2),
         "failsafe_events": int(counters.get("failsafe_events", 0)),
         "rejected_inputs": int(counters.get("rejected_inputs", 0)),
