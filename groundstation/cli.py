@@ -212,6 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     analyses = add_analyze_parser(commands)
     _add_sim_link_analyses(commands, analyses)
 
+    from groundstation.security import add_certs_parser
+
+    add_certs_parser(commands)
+
     missions = commands.add_parser("missions", help="list the shipped missions")
     missions.set_defaults(handler=_missions)
 

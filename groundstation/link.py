@@ -148,6 +148,10 @@ class FleetLink:
         except MessageError:
             self.bad_messages += 1
             return
+        if self.keys.vehicle_id_of(str(sample.key_expr)) != telemetry.vehicle_id:
+            # Access control authorizes a vehicle by key: a payload must not speak for another.
+            self.bad_messages += 1
+            return
         record = TelemetryRecord(telemetry, arrival)
         with self._lock:
             view = self._view(telemetry.vehicle_id)
@@ -161,6 +165,9 @@ class FleetLink:
         try:
             status = Status.decode(sample.payload.to_bytes())
         except MessageError:
+            self.bad_messages += 1
+            return
+        if self.keys.vehicle_id_of(str(sample.key_expr)) != status.vehicle_id:
             self.bad_messages += 1
             return
         with self._lock:
