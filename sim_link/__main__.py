@@ -12,6 +12,7 @@ from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains, gains_from_dict
 from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import PRESETS
+from sim_link.signing import load_signing_key
 from sim_link.world import MAX_VEHICLES, LoadKind, WorldConfig, main
 
 
@@ -115,6 +116,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--gcs-local-port-base", type=int, default=18570)
     parser.add_argument("--gcs-port", type=int, default=14550, help="ground-control remote port")
+    parser.add_argument(
+        "--mavlink-signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing (as PX4): sign everything sent, ignore unsigned or wrongly "
+        "signed input; FILE holds the 32-byte key as 64 hex digits (loadlift certs writes one)",
+    )
     return parser
 
 
@@ -145,6 +154,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
     args = build_parser().parse_args(argv)
     controller, cascade_gains, law_gains = _controller_and_gains(args)
     lat, lon, alt = args.home
+    signing_key = load_signing_key(args.mavlink_signing_key) if args.mavlink_signing_key else None
     return WorldConfig(
         vehicles=args.vehicles,
         speed=args.speed,
@@ -165,6 +175,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
         controller=controller,
         law_gains=law_gains,
         gains=cascade_gains or ControllerGains(),
+        mavlink_signing_key=signing_key,
     )
 
 

@@ -39,6 +39,7 @@ from sim_link.autopilot.px4 import (
     StatusText,
 )
 from sim_link.physics import dynamics as dyn
+from sim_link.signing import SignatureCheck, Verdict, signing_timestamp
 
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 LOAD_COMPONENT_ID = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
@@ -190,6 +191,10 @@ class LinkStats:
     rejected_setpoints: int = 0
     nonfinite_setpoints: int = 0
     send_errors: int = 0
+    # MAVLink signing (with a key): frames ignored before they reach any handler.
+    unsigned_rejected: int = 0
+    bad_signature_rejected: int = 0
+    replayed_rejected: int = 0
 
 
 @dataclass
@@ -225,6 +230,7 @@ class VehicleEndpoint:
         gcs_local_port: int | None = None,
         gcs_remote_port: int = 14550,
         clock: Callable[[], float] = time.time,
+        signing_key: bytes | None = None,
     ) -> None:
         self.instance = instance
         self.system_id = instance + 1
@@ -234,6 +240,9 @@ class VehicleEndpoint:
         self._out = _Buffer()
         self._encoder = mavlink.MAVLink(self._out, self.system_id, AUTOPILOT_COMPONENT_ID)
         self._load_encoder = mavlink.MAVLink(self._out, self.system_id, LOAD_COMPONENT_ID)
+        self._signature: SignatureCheck | None = None
+        if signing_key is not None:
+            self._use_signing_key(signing_key)
         self.links = [
             Link(
                 "offboard",
@@ -302,6 +311,8 @@ class VehicleEndpoint:
                 # noise: count it, but never let it redirect the link.
                 link.stats.unknown_messages += 1
                 continue
+            if self._signature is not None and not self._signature_ok(link, message, t_s):
+                continue
             link.stats.received += 1
             # Learn where the partner is (PX4 replies to whoever talks to it on a link).
             link.remote = (address[0], address[1])
@@ -311,6 +322,39 @@ class VehicleEndpoint:
             except (ValueError, TypeError, struct.error, OverflowError) as error:
                 link.stats.bad_packets += 1
                 self._warn(link, "bad_message", f"Rejected {message.get_type()}: {error}", t_s)
+
+    # --- signing -------------------------------------------------------------------------------
+
+    def _use_signing_key(self, key: bytes | None) -> None:
+        """Sign everything sent and require signatures on everything received (None: off)."""
+        self._signature = SignatureCheck(key) if key is not None else None
+        for encoder in (self._encoder, self._load_encoder):
+            encoder.signing.secret_key = key
+            encoder.signing.sign_outgoing = key is not None
+
+    def _signature_ok(self, link: Link, message: mavlink.MAVLink_message, t_s: float) -> bool:
+        assert self._signature is not None
+        verdict = self._signature.check(
+            bytes(message.get_msgbuf()), message.get_msgId(), self._wall_clock()
+        )
+        if verdict == Verdict.ACCEPTED:
+            return True
+        if verdict == Verdict.UNSIGNED:
+            link.stats.unsigned_rejected += 1
+        elif verdict == Verdict.BAD_SIGNATURE:
+            link.stats.bad_signature_rejected += 1
+        else:
+            link.stats.replayed_rejected += 1
+        self._warn(link, "signing", f"Ignored {verdict.value} {message.get_type()}", t_s)
+        return False
+
+    def _setup_signing(self, link: Link, m: mavlink.MAVLink_message, t_s: float) -> None:
+        if self._signature is None:
+            # PX4 takes a first key only over USB; sim_link's links are UDP.
+            self._warn(link, "signing", "SETUP_SIGNING ignored: start with a signing key", t_s)
+            return
+        key = bytes(m.secret_key).ljust(32, b"\0")
+        self._use_signing_key(key if any(key) else None)
 
     # --- incoming ------------------------------------------------------------------------------
 
@@ -358,6 +402,8 @@ class VehicleEndpoint:
             self._position_target(link, message, t_s)
         elif kind == "SET_ATTITUDE_TARGET":
             self._attitude_target(link, message, t_s)
+        elif kind == "SETUP_SIGNING":
+            self._setup_signing(link, message, t_s)
         elif kind == "PARAM_REQUEST_READ":
             self._param_read(link, message)
         elif kind == "PARAM_REQUEST_LIST":
@@ -678,7 +724,14 @@ class VehicleEndpoint:
     def _send(
         self, link: Link, message: mavlink.MAVLink_message, encoder: mavlink.MAVLink | None = None
     ) -> None:
-        (encoder or self._encoder).send(message)
+        encoder = encoder or self._encoder
+        if encoder.signing.sign_outgoing:
+            # One stream per link; timestamps never behind the wall clock (PX4 does the same).
+            encoder.signing.link_id = self.links.index(link)
+            encoder.signing.timestamp = max(
+                encoder.signing.timestamp, signing_timestamp(self._wall_clock())
+            )
+        encoder.send(message)
         self._flush(link)
 
     def _flush(self, link: Link) -> None:

@@ -53,6 +53,7 @@ class WorldConfig:
     gains: ControllerGains = field(default_factory=ControllerGains)
     controller: ControllerKind = ControllerKind.CASCADE  # flight-control law of every vehicle
     law_gains: LawGains | None = None  # gains of a non-cascade law (its defaults when None)
+    mavlink_signing_key: bytes | None = None  # MAVLink 2 signing on every link (32 bytes)
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicles <= MAX_VEHICLES:
@@ -137,6 +138,7 @@ class World:
                         offboard_remote_port=config.offboard_remote_port_base + i,
                         gcs_local_port=config.gcs_local_port_base + i,
                         gcs_remote_port=config.gcs_remote_port,
+                        signing_key=config.mavlink_signing_key,
                     )
                 )
         except BaseException:
@@ -230,9 +232,10 @@ def main(config: WorldConfig) -> None:
                 )
                 for e in world.endpoints
             )
+            signing = ", MAVLink signing on" if config.mavlink_signing_key else ""
             print(
                 f"sim_link: {config.vehicles} vehicle(s), load {config.load.value}, "
-                f"controller {config.controller.value}, speed x{config.speed}; {ports}",
+                f"controller {config.controller.value}, speed x{config.speed}{signing}; {ports}",
                 file=sys.stderr,
                 flush=True,
             )

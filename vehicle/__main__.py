@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vehicle.interface import Keys
+from vehicle.mavlink_signing import load_signing_key
 from vehicle.offboard_loop import VehicleConfig, main
 from vehicle.safety import AttitudeGains, Limits
 from vehicle.zenoh_bridge import ZenohSettings
@@ -113,6 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="after holding for a lost ground station, land after this long",
     )
     parser.add_argument(
+        "--mavlink-signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="sign the autopilot link with MAVLink 2 signing (the autopilot must hold the same "
+        "key, e.g. PX4 via SETUP_SIGNING over USB); FILE holds 64 hex digits. udpin:// only",
+    )
+    parser.add_argument(
         "--discovery-timeout-s",
         type=float,
         default=60.0,
@@ -156,6 +165,9 @@ def config_from_args(argv: Sequence[str] | None = None) -> VehicleConfig:
         groundstation_timeout_s=args.groundstation_timeout_s,
         groundstation_lost_land_delay_s=args.land_delay_s,
         discovery_timeout_s=args.discovery_timeout_s,
+        mavlink_signing_key=(
+            load_signing_key(args.mavlink_signing_key) if args.mavlink_signing_key else None
+        ),
     )
 
 

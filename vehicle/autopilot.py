@@ -43,6 +43,8 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync, TelemetryError
 
+from vehicle.mavlink_signing import SigningRelay
+
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
@@ -186,7 +188,12 @@ class AutopilotLink:
     """
 
     def __init__(
-        self, url: str, *, discovery_timeout_s: float = 30.0, telemetry_rate_hz: float = 50.0
+        self,
+        url: str,
+        *,
+        discovery_timeout_s: float = 30.0,
+        telemetry_rate_hz: float = 50.0,
+        signing_key: bytes | None = None,
     ) -> None:
         if not (isinstance(url, str) and url):
             raise ValueError(f"url must be a MAVSDK connection URL, got {url!r}")
@@ -198,6 +205,9 @@ class AutopilotLink:
         self.discovery_timeout_s = float(discovery_timeout_s)
         self.telemetry_rate_hz = float(telemetry_rate_hz)
         self.state = AutopilotState()
+        # MAVSDK cannot sign: with a key, it talks to the autopilot through a signing relay.
+        self._signing_key = signing_key
+        self.signing_relay: SigningRelay | None = None
         # Called on the event loop after each position sample (the vehicle publishes telemetry
         # from it, so the telemetry is as fresh as the autopilot's stream).
         self.on_position_sample: Callable[[], None] | None = None
@@ -227,6 +237,12 @@ class AutopilotLink:
         """
         self._sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
+            if self._signing_key is not None:
+                try:
+                    self.signing_relay = SigningRelay(self.url, self._signing_key)
+                except ValueError as error:
+                    raise AutopilotError(str(error)) from None
+                self.signing_relay.start()
             await self._connect()
         except BaseException:
             await self._shutdown()
@@ -240,7 +256,8 @@ class AutopilotLink:
     async def _connect(self) -> None:
         assert self._sdk is not None
         try:
-            await asyncio.wait_for(self._sdk.add_any_connection(self.url), COMMAND_TIMEOUT_S)
+            mavsdk_url = self.signing_relay.mavsdk_url if self.signing_relay else self.url
+            await asyncio.wait_for(self._sdk.add_any_connection(mavsdk_url), COMMAND_TIMEOUT_S)
         except (MavsdkConnectionError, TimeoutError) as error:
             raise AutopilotError(
                 f"cannot open the autopilot link {self.url!r}: {error}. Use a MAVSDK URL such as "
@@ -298,6 +315,9 @@ class AutopilotLink:
         self._set_connected(False)
         if sdk is not None:
             await _destroy_bounded(sdk, SHUTDOWN_STEP_TIMEOUT_S)
+        if self.signing_relay is not None:
+            self.signing_relay.close()
+            log.info("MAVLink signing relay: %s", self.signing_relay.stats)
 
     # --- queries ---------------------------------------------------------------------------
 

@@ -69,6 +69,7 @@ class VehicleConfig:
     groundstation_timeout_s: float = 1.0
     groundstation_lost_land_delay_s: float = 5.0
     discovery_timeout_s: float = 60.0
+    mavlink_signing_key: bytes | None = None  # sign the autopilot link (MAVLink 2, 32 bytes)
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicle_id <= 255:
@@ -638,6 +639,7 @@ async def run_vehicle(config: VehicleConfig, stop: asyncio.Event) -> None:
             config.autopilot_url,
             discovery_timeout_s=config.discovery_timeout_s,
             telemetry_rate_hz=config.telemetry_rate_hz,
+            signing_key=config.mavlink_signing_key,
         )
         discovery = asyncio.create_task(link.__aenter__())
         stopper = asyncio.create_task(stop.wait())
