@@ -84,6 +84,8 @@ def _sitl(args: argparse.Namespace) -> int:
             json_output=args.json,
             logs_dir=args.logs,
             timeout_s=args.timeout_s,
+            zenoh_tls=args.zenoh_tls,
+            mavlink_signing=args.mavlink_signing,
         )
     )
 
@@ -204,6 +206,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for the children's logs (default: a temp folder)",
     )
     sitl.add_argument("--timeout-s", type=float, default=600.0)
+    sitl.add_argument(
+        "--zenoh-tls",
+        action="store_true",
+        help="fresh credentials in LOGS/credentials: Zenoh over mutual TLS with access control",
+    )
+    sitl.add_argument(
+        "--mavlink-signing",
+        action="store_true",
+        help="a fresh MAVLink 2 signing key shared by sim_link and the vehicle processes",
+    )
     sitl.set_defaults(handler=_sitl)
 
     from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser

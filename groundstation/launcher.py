@@ -32,6 +32,8 @@ class SitlConfig:
     json_output: bool = False
     logs_dir: Path | None = None
     timeout_s: float = 600.0
+    zenoh_tls: bool = False  # fresh credentials: mutual TLS and access control on Zenoh
+    mavlink_signing: bool = False  # a fresh MAVLink 2 signing key for the autopilot links
 
 
 def _vehicle_limit_args(mission: Mission) -> list[str]:
@@ -51,6 +53,51 @@ def _vehicle_limit_args(mission: Mission) -> list[str]:
         f"--geofence-m={limits.north_min_m},{limits.north_max_m},"
         f"{limits.east_min_m},{limits.east_max_m}",
     ]
+
+
+@dataclass
+class _SecureArgs:
+    sim_link: list[str]
+    vehicles: dict[int, list[str]]
+    groundstation: list[str]
+
+
+def _secure_args(config: SitlConfig, mission: Mission, logs: Path, endpoint: str) -> _SecureArgs:
+    """Credentials in ``logs/credentials`` and the options that hand them to each process."""
+    secured = _SecureArgs([], {}, [])
+    if not (config.zenoh_tls or config.mavlink_signing):
+        return secured
+    from groundstation.security import CertsConfig, write_credentials
+
+    ids = [spec.id for spec in mission.vehicles]
+    written = write_credentials(
+        CertsConfig(
+            logs / "credentials",
+            vehicles=max(ids),
+            listen_endpoint=endpoint,
+            connect_endpoint=endpoint,
+            force=True,
+        )
+    )
+    by_id = {v["id"]: v for v in written["vehicles"]}
+    if config.mavlink_signing:
+        # sim_link takes one key for all its vehicles: every vehicle gets that one.
+        key = by_id[ids[0]]["mavlink_signing_key"]
+        secured.sim_link = ["--mavlink-signing-key", key]
+        for vehicle_id in ids:
+            secured.vehicles[vehicle_id] = ["--mavlink-signing-key", key]
+    if config.zenoh_tls:
+        for vehicle_id in ids:
+            secured.vehicles[vehicle_id] = [
+                *secured.vehicles.get(vehicle_id, []),
+                "--zenoh-config",
+                by_id[vehicle_id]["zenoh_config"],
+            ]
+        secured.groundstation = ["--zenoh-config", written["groundstation"]["zenoh_config"]]
+    else:
+        for vehicle_id in ids:
+            secured.vehicles[vehicle_id] += ["--zenoh-connect", endpoint.replace("tls/", "tcp/")]
+    return secured
 
 
 def run_sitl(config: SitlConfig) -> int:
@@ -75,6 +122,7 @@ def run_sitl(config: SitlConfig) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     base = free_udp_block(3 * vehicles + 1)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    secured = _secure_args(config, mission, logs, endpoint.replace("tcp/", "tls/"))
     children: list[Child] = []
     summary: dict[str, Any] = {"ok": False, "mission": mission.name}
     interrupted = False
@@ -110,6 +158,7 @@ def run_sitl(config: SitlConfig) -> int:
                     str(base + 2 * vehicles),
                     "--gcs-port",
                     str(base + 3 * vehicles),
+                    *secured.sim_link,
                 ],
                 logs,
             )
@@ -125,8 +174,7 @@ def run_sitl(config: SitlConfig) -> int:
                         str(spec.id),
                         "--autopilot",
                         f"udpin://0.0.0.0:{base + index}",
-                        "--zenoh-connect",
-                        endpoint,
+                        *(secured.vehicles.get(spec.id) or ["--zenoh-connect", endpoint]),
                         *_vehicle_limit_args(mission),
                     ],
                     logs,
@@ -137,8 +185,7 @@ def run_sitl(config: SitlConfig) -> int:
             "groundstation",
             "run",
             mission.source,
-            "--zenoh-listen",
-            endpoint,
+            *(secured.groundstation or ["--zenoh-listen", endpoint]),
             "--json",
             "--viewer",
             config.viewer,
