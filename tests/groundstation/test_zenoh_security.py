@@ -113,6 +113,8 @@ class Responder:
                     query.reply(query.key_expr, CommandReply(True, "accepted", "hold").encode())
                 except Exception as error:  # reported by the test, not lost in a thread
                     self.errors.append(repr(error))
+                finally:
+                    query.drop()  # the final reply: the asker's get ends now, not at timeout
 
     def close(self) -> None:
         self._stop.set()
@@ -213,7 +215,7 @@ def test_session_without_a_valid_certificate_cannot_reach_the_vehicle(
     with fleet(credentials) as (link, bridge, responder):
         # Control: the real ground station commands the vehicle and gets its telemetry.
         reply = link.send(1, _hold(), timeout_s=5.0)
-        assert reply.accepted, reply.reason
+        assert reply.accepted, (reply.reason, responder.payloads, responder.errors)
         bridge.publish_telemetry(_telemetry(1, 99))
         deadline = time.monotonic() + 3.0
         while link.latest(1) is None and time.monotonic() < deadline:
