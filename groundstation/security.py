@@ -551,7 +551,9 @@ def add_certs_parser(commands: Any) -> None:
     )
     certs.add_argument("--prefix", default="loadlift", help="Zenoh key prefix")
     certs.add_argument("--fleet", default="default", help="fleet name in the keys")
-    certs.add_argument("--valid-days", type=int, default=365)
+    certs.add_argument(
+        "--valid-days", type=int, default=365, help="certificate lifetime (CA and leaves)"
+    )
     certs.add_argument("--force", action="store_true", help="replace existing credentials")
     certs.add_argument("--json", action="store_true", help="print what was written as JSON")
     certs.set_defaults(handler=_certs)
