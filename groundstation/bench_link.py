@@ -32,8 +32,10 @@ def _wait(predicate: Any, timeout_s: float, what: str) -> None:
 
 
 def bench_link(
-    vehicles: int = 4, duration_s: float = 20.0, rate_hz: float = 50.0
+    vehicles: int = 4, duration_s: float = 20.0, rate_hz: float = 50.0, secure: bool = False
 ) -> dict[str, Any]:
+    """``secure``: Zenoh over mutual TLS with access control, and MAVLink signing (fresh
+    credentials from ``loadlift certs``' generator), to measure what they cost."""
     if not 1 <= vehicles <= 16:
         raise ValueError(f"vehicles must be 1..16, got {vehicles}")
     base = free_udp_block(3 * vehicles + 1)
@@ -44,6 +46,23 @@ def bench_link(
     latencies: dict[int, list[float]] = {i: [] for i in range(1, vehicles + 1)}
     sequences: dict[int, list[int]] = {i: [] for i in range(1, vehicles + 1)}
     measuring = threading.Event()
+    zenoh_settings = GroundZenohSettings(listen=(endpoint,))
+    sim_security: list[str] = []
+    vehicle_zenoh = {i: ["--zenoh-connect", endpoint] for i in range(1, vehicles + 1)}
+    if secure:
+        from groundstation.security import CertsConfig, write_credentials
+
+        tls = endpoint.replace("tcp/", "tls/")
+        written = write_credentials(
+            CertsConfig(logs / "credentials", vehicles, listen_endpoint=tls, connect_endpoint=tls)
+        )
+        zenoh_settings = GroundZenohSettings(
+            config_file=Path(written["groundstation"]["zenoh_config"])
+        )
+        key = written["vehicles"][0]["mavlink_signing_key"]  # sim_link: one key for all
+        sim_security = ["--mavlink-signing-key", key]
+        for v in written["vehicles"]:
+            vehicle_zenoh[v["id"]] = ["--zenoh-config", v["zenoh_config"], *sim_security]
 
     def on_telemetry(record: TelemetryRecord) -> None:
         if measuring.is_set():
@@ -54,7 +73,7 @@ def bench_link(
 
     link = FleetLink(
         Keys(),
-        GroundZenohSettings(listen=(endpoint,)),
+        zenoh_settings,
         on_telemetry=on_telemetry,
         keep_history=False,
     )
@@ -74,6 +93,7 @@ def bench_link(
                 str(gcs_local),
                 "--gcs-port",
                 str(gcs),
+                *sim_security,
             ],
             logs,
         )
@@ -89,8 +109,7 @@ def bench_link(
                         str(i + 1),
                         "--autopilot",
                         f"udpin://0.0.0.0:{remote + i}",
-                        "--zenoh-connect",
-                        endpoint,
+                        *vehicle_zenoh[i + 1],
                         "--rate-hz",
                         str(rate_hz),
                         "--telemetry-rate-hz",
@@ -133,6 +152,7 @@ def bench_link(
         "vehicles": vehicles,
         "rate_hz": rate_hz,
         "duration_s": duration_s,
+        "secure": secure,
         "telemetry_samples": int(received),
         "telemetry_latency_ms_p50": _percentile(all_latencies_ms, 50),
         "telemetry_latency_ms_p99": _percentile(all_latencies_ms, 99),

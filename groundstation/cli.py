@@ -20,7 +20,7 @@ def _bench(args: argparse.Namespace) -> int:
         from groundstation.bench_link import bench_link
 
         try:
-            result = bench_link(args.vehicles, args.duration_s, args.rate_hz)
+            result = bench_link(args.vehicles, args.duration_s, args.rate_hz, args.secure)
         except (RuntimeError, ValueError) as error:
             print(f"loadlift bench link: error: {error}", file=sys.stderr)
             return 1
@@ -132,6 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--duration-s", type=float, default=20.0, help="link: measured time")
     bench.add_argument(
         "--rate-hz", type=float, default=50.0, help="link: setpoint and telemetry rate"
+    )
+    bench.add_argument(
+        "--secure",
+        action="store_true",
+        help="link: Zenoh mutual TLS + access control and MAVLink signing (docs/security.md)",
     )
     bench.set_defaults(handler=_bench)
 
