@@ -20,7 +20,7 @@ def _bench(args: argparse.Namespace) -> int:
         from groundstation.bench_link import bench_link
 
         try:
-            result = bench_link(args.vehicles, args.duration_s, args.rate_hz)
+            result = bench_link(args.vehicles, args.duration_s, args.rate_hz, args.secure)
         except (RuntimeError, ValueError) as error:
             print(f"loadlift bench link: error: {error}", file=sys.stderr)
             return 1
@@ -85,6 +85,8 @@ def _sitl(args: argparse.Namespace) -> int:
             logs_dir=args.logs,
             timeout_s=args.timeout_s,
             trajectory_file=args.trajectory,
+            zenoh_tls=args.zenoh_tls,
+            mavlink_signing=args.mavlink_signing,
         )
     )
 
@@ -131,6 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--duration-s", type=float, default=20.0, help="link: measured time")
     bench.add_argument(
         "--rate-hz", type=float, default=50.0, help="link: setpoint and telemetry rate"
+    )
+    bench.add_argument(
+        "--secure",
+        action="store_true",
+        help="link: Zenoh mutual TLS + access control and MAVLink signing (docs/security.md)",
     )
     bench.set_defaults(handler=_bench)
 
@@ -219,6 +226,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for the children's logs (default: a temp folder)",
     )
     sitl.add_argument("--timeout-s", type=float, default=600.0)
+    sitl.add_argument(
+        "--zenoh-tls",
+        action="store_true",
+        help="fresh credentials in LOGS/credentials: Zenoh over mutual TLS with access control",
+    )
+    sitl.add_argument(
+        "--mavlink-signing",
+        action="store_true",
+        help="a fresh MAVLink 2 signing key shared by sim_link and the vehicle processes",
+    )
     sitl.set_defaults(handler=_sitl)
 
     from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser
@@ -229,6 +246,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_learn_parser(commands)
     analyses = add_analyze_parser(commands)
     _add_sim_link_analyses(commands, analyses)
+
+    from groundstation.security import add_certs_parser
+
+    add_certs_parser(commands)
 
     missions = commands.add_parser("missions", help="list the shipped missions")
     missions.set_defaults(handler=_missions)
