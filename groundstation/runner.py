@@ -72,6 +72,40 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
     return result.trajectory
 
 
+SETTLED_SWING_DEG = 0.3
+SETTLED_FOR_S = 1.0
+SETTLE_TIMEOUT_S = 15.0
+
+
+def wait_loads_settled(
+    link: FleetLink,
+    ids: list[int],
+    swing_deg: float = SETTLED_SWING_DEG,
+    for_s: float = SETTLED_FOR_S,
+    timeout_s: float = SETTLE_TIMEOUT_S,
+) -> list[int]:
+    """Wait until every vehicle's load has hung within ``swing_deg`` for ``for_s`` (a move that
+    starts with the take-off's swing still in the load carries it into the residual); returns
+    the vehicles still swinging at ``timeout_s`` (vehicles without a load count as settled)."""
+    still_since = {i: math.inf for i in ids}
+    deadline = time.monotonic() + timeout_s
+    while True:
+        now = time.monotonic()
+        for i in ids:
+            record = link.latest(i)
+            t = record.telemetry if record is not None else None
+            if t is None or not t.load_valid:
+                still_since[i] = min(still_since[i], now - for_s)
+            elif max(abs(a) for a in t.load_angles_rad) <= math.radians(swing_deg):
+                still_since[i] = min(still_since[i], now)
+            else:
+                still_since[i] = math.inf
+        swinging = [i for i in ids if now - still_since[i] < for_s]
+        if not swinging or now >= deadline:
+            return swinging
+        time.sleep(0.05)
+
+
 def summarize(
     link: FleetLink,
     vehicle_id: int,
@@ -168,7 +202,8 @@ def run_mission(
             trajectories[i] = plan(mission, predicted[i], i)
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
-        time.sleep(1.0)  # let the load settle under the hover
+        progress.phase = "waiting for the loads to settle"
+        unsettled = wait_loads_settled(link, ids)
         progress.phase = "uploading"
         for i in ids:
             record = link.latest(i)
@@ -180,6 +215,7 @@ def run_mission(
                 on_plan(i, trajectories[i])
         fleet.upload(trajectories)
         start = fleet.start_together({i: t.trajectory_id for i, t in trajectories.items()})
+        start_margin_s = start - time.time()  # < 0: the vehicles joined the trajectory late
         progress.phase = "flying the trajectory"
         duration = max(t.duration_s for t in trajectories.values())
         move_end = start + duration
@@ -198,7 +234,21 @@ def run_mission(
             "ok": True,
             "mission": mission.name,
             "vehicles": [summarize(link, i, start, move_end, first, landed) for i in ids],
+            "start_margin_s": round(start_margin_s, 3),
         }
+        warnings = []
+        if unsettled:
+            warnings.append(
+                f"vehicles {unsettled}: the load still swung more than {SETTLED_SWING_DEG} deg "
+                f"{SETTLE_TIMEOUT_S:g} s after take-off; the residual swing includes it"
+            )
+        if start_margin_s < 0.0:
+            warnings.append(
+                f"the start was {-start_margin_s:.2f} s past before every vehicle had it: they "
+                "joined the trajectory late (a busy machine or link)"
+            )
+        if warnings:
+            summary["warnings"] = warnings
     except (FleetError, ValueError, RuntimeError) as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
         progress.phase = "failed; landing"
