@@ -115,6 +115,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--gcs-local-port-base", type=int, default=18570)
     parser.add_argument("--gcs-port", type=int, default=14550, help="ground-control remote port")
+    parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a fault (repeatable): link:vehicle=N,loss=PCT,latency_ms=MS,jitter_ms=MS,"
+        "duplicate=PCT,corrupt=PCT | motor:vehicle=N,index=I[,off=0|1] | "
+        "cog:vehicle=N,x_m=X,y_m=Y,z_m=Z | gust:vehicle=N,north_n=F,east_n=F,down_n=F,"
+        "duration_s=S; append @t=SECONDS (simulated time) to schedule it",
+    )
+    parser.add_argument(
+        "--fault-port",
+        type=int,
+        default=None,
+        help="accept live fault SPECs (no @t=) as UDP datagrams on 127.0.0.1:PORT",
+    )
+    parser.add_argument(
+        "--events",
+        type=Path,
+        default=None,
+        metavar="PATH.jsonl",
+        help="write faults, flight-mode changes and 20 Hz poses as JSON lines",
+    )
     return parser
 
 
@@ -165,6 +188,9 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
         controller=controller,
         law_gains=law_gains,
         gains=cascade_gains or ControllerGains(),
+        faults=tuple(args.fault),
+        fault_port=args.fault_port,
+        events_path=args.events,
     )
 
 

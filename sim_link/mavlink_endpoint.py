@@ -468,7 +468,33 @@ class VehicleEndpoint:
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._send_autopilot_version(link)
             return CommandOutcome(Result.ACCEPTED)
+        if command == mavlink.MAV_CMD_INJECT_FAILURE:
+            return self._inject_failure(params)
         return CommandOutcome(Result.UNSUPPORTED, f"command {command} not supported")
+
+    def _inject_failure(self, params: list[float]) -> CommandOutcome:
+        """MAV_CMD_INJECT_FAILURE as PX4 handles it for motors: param1 FAILURE_UNIT, param2
+        FAILURE_TYPE (OK or OFF), param3 instance (0: all motors, else motor 1-4); refused
+        unless SYS_FAILURE_EN is 1."""
+        if self.autopilot.param("SYS_FAILURE_EN") < 0.5:
+            return CommandOutcome(Result.DENIED, "Failure injection disabled (SYS_FAILURE_EN)")
+        unit, kind, instance = (int(v) if math.isfinite(v) else -1 for v in params[:3])
+        if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
+            return CommandOutcome(Result.UNSUPPORTED, f"failure unit {unit} not simulated")
+        if kind not in (mavlink.FAILURE_TYPE_OK, mavlink.FAILURE_TYPE_OFF):
+            return CommandOutcome(Result.UNSUPPORTED, f"failure type {kind} not simulated")
+        if not 0 <= instance <= 4:
+            return CommandOutcome(Result.DENIED, f"motor instance must be 0-4, got {instance}")
+        failed = 1.0 if kind == mavlink.FAILURE_TYPE_OFF else 0.0
+        motors = range(4) if instance == 0 else (instance - 1,)
+        for index in motors:
+            self.autopilot.vehicle.plant.param_vector[dyn.P_MOTOR_FAILED + index] = failed
+        state = "off" if failed else "ok"
+        label = "all" if instance == 0 else str(instance)
+        self.autopilot.events.append(
+            StatusText(MAV_SEVERITY_WARNING, f"Failure injected: motor {label} {state}")
+        )
+        return CommandOutcome(Result.ACCEPTED)
 
     def _set_interval(
         self, link: Link, message_id: float, interval_us: float, t_s: float

@@ -15,12 +15,14 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains
 from sim_link.autopilot.px4 import AutopilotParams, Px4Autopilot
 from sim_link.autopilot.vehicle_sim import SimulatedVehicle
-from sim_link.mavlink_endpoint import Home, VehicleEndpoint
+from sim_link.faults import FaultController, FaultyEndpoint, parse_fault
+from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, _vector3, preset
 
 MAX_VEHICLES = 16
@@ -53,6 +55,9 @@ class WorldConfig:
     gains: ControllerGains = field(default_factory=ControllerGains)
     controller: ControllerKind = ControllerKind.CASCADE  # flight-control law of every vehicle
     law_gains: LawGains | None = None  # gains of a non-cascade law (its defaults when None)
+    faults: tuple[str, ...] = ()  # fault SPECs (sim_link.faults), @t= in simulated seconds
+    fault_port: int | None = None  # UDP port on 127.0.0.1 for live fault SPECs
+    events_path: Path | None = None  # JSON-lines log of faults, mode changes and poses
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicles <= MAX_VEHICLES:
@@ -74,6 +79,12 @@ class WorldConfig:
                     f"{self.controller.value}"
                 )
         self.make_load()  # raises ValueError naming the load field
+        for text in self.faults:
+            spec = parse_fault(text)  # FaultError (a ValueError) names the field
+            if not spec.kind.in_plant:
+                raise ValueError(f"fault {text!r}: {spec.kind.value} is a launcher fault")
+            if not 1 <= (spec.vehicle_id or 0) <= self.vehicles:
+                raise ValueError(f"fault {text!r}: vehicle must be 1..{self.vehicles}")
         steps = self.tick_s / self.dt_s
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(
@@ -111,7 +122,8 @@ class World:
         self.config = config
         self.t_s = 0.0
         self.overruns = 0
-        self.endpoints: list[VehicleEndpoint] = []
+        self.endpoints: list[FaultyEndpoint] = []
+        self.faults: FaultController | None = None
         self._steps_per_tick = round(config.tick_s / config.dt_s)
         try:
             for i in range(config.vehicles):
@@ -127,7 +139,7 @@ class World:
                 vehicle.reset((0.0, config.spacing_m * i, 0.0))
                 autopilot = Px4Autopilot(vehicle, config.autopilot)
                 self.endpoints.append(
-                    VehicleEndpoint(
+                    FaultyEndpoint(
                         i,
                         autopilot,
                         config.home,
@@ -139,6 +151,12 @@ class World:
                         gcs_remote_port=config.gcs_remote_port,
                     )
                 )
+            self.faults = FaultController(
+                self.endpoints,
+                tuple(parse_fault(text) for text in config.faults),
+                config.fault_port,
+                config.events_path,
+            )
         except BaseException:
             self.close()
             raise
@@ -146,6 +164,8 @@ class World:
         for endpoint in self.endpoints:
             for sock in endpoint.sockets():
                 self._selector.register(sock, selectors.EVENT_READ, endpoint)
+        if self.faults.sock is not None:
+            self._selector.register(self.faults.sock, selectors.EVENT_READ, None)
 
     def __enter__(self) -> World:
         return self
@@ -159,6 +179,8 @@ class World:
             selector.close()
         for endpoint in self.endpoints:
             endpoint.close()
+        if self.faults is not None:
+            self.faults.close()
 
     def tick(self) -> None:
         """Advance the whole world by one tick of simulated time and publish telemetry."""
@@ -169,10 +191,16 @@ class World:
         self.t_s += self.config.tick_s
         for endpoint in self.endpoints:
             endpoint.publish(self.t_s)
+        if self.faults is not None:
+            self.faults.tick(self.t_s)
 
     def service_sockets(self, timeout_s: float) -> None:
         for key, _ in self._selector.select(max(0.0, timeout_s)):
-            endpoint: VehicleEndpoint = key.data
+            endpoint: FaultyEndpoint | None = key.data
+            if endpoint is None:
+                if self.faults is not None:
+                    self.faults.service(self.t_s)
+                continue
             endpoint.receive(key.fileobj, self.t_s)  # type: ignore[arg-type]
 
     def run(self, stop: threading.Event) -> None:
@@ -186,10 +214,15 @@ class World:
             self.tick()
             target = wall_start + (self.t_s - sim_start) / speed
             while True:
-                remaining = target - time.monotonic()
+                now = time.monotonic()
+                remaining = target - now
                 if remaining <= 0.0:
                     break
-                self.service_sockets(remaining)
+                # Delayed datagrams (link faults) go out on time, not at the next tick.
+                due = min(e.next_due_s() for e in self.endpoints)
+                self.service_sockets(min(remaining, max(0.0, due - now)))
+                for endpoint in self.endpoints:
+                    endpoint.pump(self.t_s)
             self.service_sockets(0.0)
             if time.monotonic() - target > 0.25:
                 # Fell behind (machine busy): resynchronize rather than sprint to catch up.
@@ -209,7 +242,15 @@ class World:
                     "setpoint_timing": endpoint.setpoint_timing(),
                 }
             )
-        return {"t_s": round(self.t_s, 3), "overruns": self.overruns, "vehicles": vehicles}
+        faults: dict[str, object] = {}
+        if self.faults is not None and (self.faults.applied or self.faults.link_stats()):
+            faults = {"applied": self.faults.applied, "link": self.faults.link_stats()}
+        return {
+            "t_s": round(self.t_s, 3),
+            "overruns": self.overruns,
+            "vehicles": vehicles,
+            **({"faults": faults} if faults else {}),
+        }
 
 
 def main(config: WorldConfig) -> None:
@@ -237,6 +278,8 @@ def main(config: WorldConfig) -> None:
                 flush=True,
             )
             world.run(stop)
+            if world.faults is not None:
+                world.faults.events.write("stop", world.t_s, stats=world.stats())
             print(
                 f"sim_link: stopped at t={world.t_s:.2f} s; {world.stats()}",
                 file=sys.stderr,

@@ -108,6 +108,7 @@ class AutopilotParams:
     # Setpoint stream [Hz] needed to enter offboard. Not a PX4 parameter (PX4 checks the age
     # against COM_OF_LOSS_T); the name fits MAVLink's 16-character param_id.
     COM_OF_MIN_RATE: float = 2.0
+    SYS_FAILURE_EN: float = 0.0  # 1: accept MAV_CMD_INJECT_FAILURE (as PX4)
 
     def __post_init__(self) -> None:
         for f in fields(self):

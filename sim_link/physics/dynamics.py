@@ -55,7 +55,9 @@ P_SUSPENSION = 28  # 3 values, body frame [m]
 P_HOLD_VEHICLE = 31  # 1.0: the vehicle is held in place (test stand), only the load moves
 P_GROUND_Z = 32  # ground height, NED z [m]
 P_GROUND_ON = 33  # 1.0: ground contact enabled
-NP = 34
+P_MOTOR_FAILED = 34  # 4 values: 1.0 = motor i off (it spins down and gives no thrust)
+P_EXT_FORCE = 38  # 3 values: external force at the body origin, NED [N] (wind gusts)
+NP = 41
 
 INPUT_WRENCH = 0  # u = [thrust N along -z body, torque x, y, z FRD N m]
 INPUT_MOTORS = 1  # u = four rotor speed commands [rad/s]
@@ -200,7 +202,8 @@ def rotor_wrench(x: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
     km = p[P_KM]
     out[:] = 0.0
     for i in range(4):
-        w = min(max(x[ROTOR0 + i], p[P_W_MIN]), p[P_W_MAX])
+        w_lo = 0.0 if p[P_MOTOR_FAILED + i] > 0.5 else p[P_W_MIN]
+        w = min(max(x[ROTOR0 + i], w_lo), p[P_W_MAX])
         f = kt * w * w
         out[0] += f
         out[1] += -_ROTOR_SY[i] * a * f
@@ -243,13 +246,16 @@ def derivative(
         tau_y = 0.0
         tau_z = 0.0
         for i in range(4):
-            w = min(max(x[ROTOR0 + i], w_lo), w_hi)
+            failed = p[P_MOTOR_FAILED + i] > 0.5
+            lo = 0.0 if failed else w_lo
+            w = min(max(x[ROTOR0 + i], lo), w_hi)
             f = kt * w * w
             thrust += f
             tau_x -= _ROTOR_SY[i] * a * f
             tau_y += _ROTOR_SX[i] * a * f
             tau_z += _ROTOR_DIR[i] * km * w * w
-            cmd = min(max(u[i], w_lo), w_hi)
+            # A failed motor ignores its command and spins down (PX4's "failure motor off").
+            cmd = 0.0 if failed else min(max(u[i], w_lo), w_hi)
             dx[ROTOR0 + i] = (cmd - x[ROTOR0 + i]) / p[P_TAU_MOTOR]
     else:
         thrust, tau_x, tau_y, tau_z = u[0], u[1], u[2], u[3]
@@ -325,9 +331,10 @@ def derivative(
     ex = fbx - m * cx
     ey = fby - m * cy
     ez = fbz - m * cz
-    ws[0, 8] = r00 * ex + r01 * ey + r02 * ez
-    ws[1, 8] = r10 * ex + r11 * ey + r12 * ez
-    ws[2, 8] = r20 * ex + r21 * ey + r22 * ez + m * g
+    ws[0, 8] = r00 * ex + r01 * ey + r02 * ez + p[P_EXT_FORCE]
+    ws[1, 8] = r10 * ex + r11 * ey + r12 * ez + p[P_EXT_FORCE + 1]
+    # An external force at the body origin enters the velocity rows only (its J is [I, 0]).
+    ws[2, 8] = r20 * ex + r21 * ey + r22 * ez + m * g + p[P_EXT_FORCE + 2]
     ux = gbx - m * cx
     uy = gby - m * cy
     uz = gbz - m * cz

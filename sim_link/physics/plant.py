@@ -258,7 +258,9 @@ class Plant:
         return self.state
 
     def set_cog_offset(self, cog_offset_m: Sequence[float]) -> None:
-        """Move the vehicle's CoG in flight (a slipping battery); the state is kept."""
+        """Move the vehicle's CoG in flight (a slipping battery); the state is kept, and so
+        are injected faults (failed motors, external force)."""
+        faults = self.param_vector[dyn.P_MOTOR_FAILED : dyn.P_EXT_FORCE + 3].copy()
         self.param_vector = pack_params(
             self.params,
             self.load,
@@ -267,6 +269,7 @@ class Plant:
             ground_z_ned_m=self._ground_z,
             gravity_m_s2=self._gravity,
         )
+        self.param_vector[dyn.P_MOTOR_FAILED : dyn.P_EXT_FORCE + 3] = faults
 
     @property
     def state(self) -> VehicleState:
