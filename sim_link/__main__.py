@@ -12,7 +12,10 @@ from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains, gains_from_dict
 from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import PRESETS
+from sim_link.physics.shared_payload import SharedPayload
 from sim_link.world import MAX_VEHICLES, LoadKind, WorldConfig, main
+
+SHARED = "shared"
 
 
 def _triple(text: str) -> tuple[float, float, float]:
@@ -47,12 +50,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--load",
-        choices=[k.value for k in LoadKind],
+        choices=[*(k.value for k in LoadKind), SHARED],
         default="slung",
-        help="load carried by every vehicle",
+        help="load carried by every vehicle; shared: one payload on a cable from each vehicle "
+        "(the vehicles start on a ring around home, the payload on the ground below)",
     )
-    parser.add_argument("--load-mass-kg", type=float, default=0.1)
-    parser.add_argument("--cable-length-m", type=float, default=0.6, help="slung load cable")
+    parser.add_argument(
+        "--load-mass-kg",
+        type=float,
+        default=None,
+        help="load mass (default 0.1 per vehicle; shared payload 0.2)",
+    )
+    parser.add_argument(
+        "--cable-length-m",
+        type=float,
+        default=None,
+        help="slung load cable (default 0.6; each shared-payload cable 1.2)",
+    )
+    parser.add_argument(
+        "--payload-ring-radius-m",
+        type=float,
+        default=0.85,
+        help="shared payload: radius of the ring the vehicles start on",
+    )
     parser.add_argument(
         "--fixed-load-position-frd-m",
         type=_triple,
@@ -168,13 +188,24 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
     args = build_parser().parse_args(argv)
     controller, cascade_gains, law_gains = _controller_and_gains(args)
     lat, lon, alt = args.home
+    shared = args.load == SHARED
+    payload = (
+        SharedPayload(
+            mass_kg=0.2 if args.load_mass_kg is None else args.load_mass_kg,
+            cable_length_m=1.2 if args.cable_length_m is None else args.cable_length_m,
+        )
+        if shared
+        else None
+    )
     return WorldConfig(
         vehicles=args.vehicles,
         speed=args.speed,
         preset=args.preset,
-        load=LoadKind(args.load),
-        load_mass_kg=args.load_mass_kg,
-        cable_length_m=args.cable_length_m,
+        load=LoadKind.NONE if shared else LoadKind(args.load),
+        load_mass_kg=0.1 if args.load_mass_kg is None else args.load_mass_kg,
+        cable_length_m=0.6 if args.cable_length_m is None else args.cable_length_m,
+        shared_payload=payload,
+        payload_ring_radius_m=args.payload_ring_radius_m,
         fixed_load_position_frd_m=args.fixed_load_position_frd_m,
         cog_offset_m=args.cog_offset_m,
         home=Home(lat, lon, alt),

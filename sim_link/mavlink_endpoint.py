@@ -39,6 +39,7 @@ from sim_link.autopilot.px4 import (
     StatusText,
 )
 from sim_link.physics import dynamics as dyn
+from sim_link.physics.shared_payload import SharedPayload
 
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 LOAD_COMPONENT_ID = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
@@ -250,6 +251,8 @@ class VehicleEndpoint:
         ]
         # Wall-clock arrival of every accepted offboard setpoint, for the link benchmark.
         self.setpoint_arrivals_s: deque[float] = deque(maxlen=200_000)
+        # Set by the world when this vehicle carries a share of a shared payload.
+        self.shared_payload: SharedPayload | None = None
         self._battery_used_mah = 0.0
         self._last_energy_t = 0.0
         self._last_warning_s: dict[str, float] = {}
@@ -963,26 +966,39 @@ class VehicleEndpoint:
             return mavlink.MAVLink_system_time_message(int(self._wall_clock() * 1e6), boot_ms)
         if name == "LOAD":
             p = vehicle.plant.param_vector
-            if p[dyn.P_LOAD_MASS] <= 0.0:
+            cable = vehicle.cable_sample
+            if cable is not None and self.shared_payload is not None:
+                # This vehicle's cable to the shared payload, and the payload itself.
+                data = [
+                    *cable.angles_rad,
+                    *cable.rates_rad_s,
+                    *cable.payload_position_ned_m,
+                    *cable.payload_velocity_ned_m_s,
+                    1.0 if cable.taut else 0.0,
+                    self.shared_payload.cable_length_m,
+                    self.shared_payload.mass_kg,
+                ]
+            elif p[dyn.P_LOAD_MASS] > 0.0:
+                pos = np.empty(3)
+                vel = np.empty(3)
+                dyn.load_kinematics(x, p, pos, vel)
+                data = [
+                    x[dyn.LOAD_PHI],
+                    x[dyn.LOAD_THETA],
+                    x[dyn.LOAD_DPHI],
+                    x[dyn.LOAD_DTHETA],
+                    pos[0],
+                    pos[1],
+                    pos[2],
+                    vel[0],
+                    vel[1],
+                    vel[2],
+                    x[dyn.LOAD_TAUT],
+                    p[dyn.P_CABLE],
+                    p[dyn.P_LOAD_MASS],
+                ]
+            else:
                 return None
-            pos = np.empty(3)
-            vel = np.empty(3)
-            dyn.load_kinematics(x, p, pos, vel)
-            data = [
-                x[dyn.LOAD_PHI],
-                x[dyn.LOAD_THETA],
-                x[dyn.LOAD_DPHI],
-                x[dyn.LOAD_DTHETA],
-                pos[0],
-                pos[1],
-                pos[2],
-                vel[0],
-                vel[1],
-                vel[2],
-                x[dyn.LOAD_TAUT],
-                p[dyn.P_CABLE],
-                p[dyn.P_LOAD_MASS],
-            ]
             data += [0.0] * (58 - len(data))
             return mavlink.MAVLink_debug_float_array_message(
                 time_usec=int(self._wall_clock() * 1e6),

@@ -17,13 +17,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains
+from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.px4 import AutopilotParams, Px4Autopilot
 from sim_link.autopilot.vehicle_sim import SimulatedVehicle
 from sim_link.faults import FaultController, FaultyEndpoint, parse_fault
 from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, _vector3, preset
+from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 
 MAX_VEHICLES = 16
 
@@ -58,6 +62,10 @@ class WorldConfig:
     faults: tuple[str, ...] = ()  # fault SPECs (sim_link.faults), @t= in simulated seconds
     fault_port: int | None = None  # UDP port on 127.0.0.1 for live fault SPECs
     events_path: Path | None = None  # JSON-lines log of faults, mode changes and poses
+    # One payload carried by every vehicle on its own cable (load must then be NONE); the
+    # vehicles start on a ring of this radius around home, the payload on the ground below.
+    shared_payload: SharedPayload | None = None
+    payload_ring_radius_m: float = 0.85
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicles <= MAX_VEHICLES:
@@ -79,6 +87,17 @@ class WorldConfig:
                     f"{self.controller.value}"
                 )
         self.make_load()  # raises ValueError naming the load field
+        if self.shared_payload is not None:
+            if self.load != LoadKind.NONE:
+                raise ValueError("a shared payload replaces the vehicles' own loads: use load none")
+            radius = self.payload_ring_radius_m
+            if not (math.isfinite(radius) and 0.3 <= radius <= 10.0):
+                raise ValueError(f"payload_ring_radius_m must be in [0.3, 10], got {radius}")
+            if self.vehicles > 1 and self.shared_payload.cable_length_m < 1.1 * radius:
+                raise ValueError(
+                    f"shared payload cable_length_m ({self.shared_payload.cable_length_m}) must be "
+                    f">= 1.1 x payload_ring_radius_m ({radius}) to lift the payload"
+                )
         for text in self.faults:
             spec = parse_fault(text)  # FaultError (a ValueError) names the field
             if not spec.kind.in_plant:
@@ -125,6 +144,12 @@ class World:
         self.endpoints: list[FaultyEndpoint] = []
         self.faults: FaultController | None = None
         self._steps_per_tick = round(config.tick_s / config.dt_s)
+        self.fleet: PayloadFleet | None = None
+        payload = config.shared_payload
+        if payload is not None:
+            starts = ring_positions_ned_m(config.vehicles, config.payload_ring_radius_m)
+        else:
+            starts = np.array([(0.0, config.spacing_m * i, 0.0) for i in range(config.vehicles)])
         try:
             for i in range(config.vehicles):
                 vehicle = SimulatedVehicle(
@@ -135,8 +160,9 @@ class World:
                     config.dt_s,
                     controller=config.controller,
                     law_gains=config.law_gains,
+                    carried_mass_kg=0.0 if payload is None else payload.mass_kg / config.vehicles,
                 )
-                vehicle.reset((0.0, config.spacing_m * i, 0.0))
+                vehicle.reset(starts[i])
                 autopilot = Px4Autopilot(vehicle, config.autopilot)
                 self.endpoints.append(
                     FaultyEndpoint(
@@ -151,6 +177,12 @@ class World:
                         gcs_remote_port=config.gcs_remote_port,
                     )
                 )
+            if payload is not None:
+                self.fleet = PayloadFleet(
+                    [endpoint.autopilot.vehicle for endpoint in self.endpoints], payload
+                )
+                for endpoint in self.endpoints:
+                    endpoint.shared_payload = payload
             self.faults = FaultController(
                 self.endpoints,
                 tuple(parse_fault(text) for text in config.faults),
@@ -186,8 +218,12 @@ class World:
         """Advance the whole world by one tick of simulated time and publish telemetry."""
         for endpoint in self.endpoints:
             endpoint.autopilot.update(self.t_s)
-        for endpoint in self.endpoints:
-            endpoint.autopilot.vehicle.advance(self._steps_per_tick)
+        if self.fleet is not None:
+            self.fleet.advance(self._steps_per_tick)
+            self.fleet.cable_samples()
+        else:
+            for endpoint in self.endpoints:
+                endpoint.autopilot.vehicle.advance(self._steps_per_tick)
         self.t_s += self.config.tick_s
         for endpoint in self.endpoints:
             endpoint.publish(self.t_s)
@@ -245,11 +281,19 @@ class World:
         faults: dict[str, object] = {}
         if self.faults is not None and (self.faults.applied or self.faults.link_stats()):
             faults = {"applied": self.faults.applied, "link": self.faults.link_stats()}
+        payload: dict[str, object] = {}
+        if self.fleet is not None:
+            body = self.fleet.body
+            payload = {
+                "position_ned_m": [round(float(v), 3) for v in body.position_ned_m],
+                "tensions_n": [round(float(v), 3) for v in body.tensions_n],
+            }
         return {
             "t_s": round(self.t_s, 3),
             "overruns": self.overruns,
             "vehicles": vehicles,
             **({"faults": faults} if faults else {}),
+            **({"shared_payload": payload} if payload else {}),
         }
 
 
@@ -271,8 +315,14 @@ def main(config: WorldConfig) -> None:
                 )
                 for e in world.endpoints
             )
+            payload = config.shared_payload
+            load = (
+                f"shared payload {payload.mass_kg:g} kg on {payload.cable_length_m:g} m cables"
+                if payload is not None
+                else config.load.value
+            )
             print(
-                f"sim_link: {config.vehicles} vehicle(s), load {config.load.value}, "
+                f"sim_link: {config.vehicles} vehicle(s), load {load}, "
                 f"controller {config.controller.value}, speed x{config.speed}; {ports}",
                 file=sys.stderr,
                 flush=True,

@@ -16,6 +16,7 @@ from sim_link.autopilot.laws import ControllerKind, LawGains
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import Load, QuadrotorParams, SlungLoad
 from sim_link.physics.plant import Plant, VehicleState
+from sim_link.physics.shared_payload import CableSample
 
 
 class SimulatedVehicle:
@@ -24,8 +25,9 @@ class SimulatedVehicle:
 
     ``gains`` are the cascade's (also the limits, mixer and attitude/rate loops the other laws
     fall back on); ``law_gains`` those of the selected law (its defaults when None). Every law
-    knows the mass it carries (the vehicle and any load, as PX4's hover thrust does) but models
-    the CoG at the body origin.
+    knows the mass it carries (the vehicle and any load, as PX4's hover thrust does; plus
+    ``carried_mass_kg``, a share of a payload on an external cable) but models the CoG at the
+    body origin.
     """
 
     def __init__(
@@ -39,7 +41,10 @@ class SimulatedVehicle:
         ground_z_ned_m: float | None = 0.0,
         controller: ControllerKind | str = ControllerKind.CASCADE,
         law_gains: LawGains | None = None,
+        carried_mass_kg: float = 0.0,
     ) -> None:
+        if not (math.isfinite(carried_mass_kg) and carried_mass_kg >= 0.0):
+            raise ValueError(f"carried_mass_kg must be finite and >= 0, got {carried_mass_kg!r}")
         self.plant = Plant(params, load, cog_offset_m, dt_s, ground_z_ned_m=ground_z_ned_m)
         self.gains = gains or ctl.ControllerGains()
         self.controller = ControllerKind.parse(controller)
@@ -47,6 +52,7 @@ class SimulatedVehicle:
         # Like setting PX4's hover thrust for the loaded vehicle: the model mass includes the load.
         body_mass = float(self.plant.param_vector[dyn.P_MASS])
         mass_model = params.mass_kg + load.mass_kg if isinstance(load, SlungLoad) else body_mass
+        mass_model += carried_mass_kg  # a share of a payload carried by several vehicles
         self.controller_params = laws.pack_law(
             self.controller,
             params,
@@ -59,6 +65,8 @@ class SimulatedVehicle:
         self.controller_state = laws.new_law_state()
         self.setpoint = ctl.new_setpoint(ctl.SetpointMode.MOTORS_OFF)
         self._step_index = 0
+        # The vehicle's cable to a shared payload, as its load sensor sees it (PayloadFleet).
+        self.cable_sample: CableSample | None = None
 
     @property
     def dt_s(self) -> float:
