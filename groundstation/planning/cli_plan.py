@@ -5,7 +5,9 @@ swing-free planners (seed chapter 5) and of the load-swing spectral analysis (ta
 ``--duration-s``) with one method, flies it and the cubic on the full in-process plant, and
 reports the residual swing of both. ``--cable-length-error 0.2`` plans with a cable 20% longer
 than the plant's (the model-free Nelder-Mead planner learns on the plant itself and ignores it).
-The last stdout line is one JSON object with ``--json``.
+``--payload shared`` flies a ring of vehicles carrying one payload instead (seed section 7.2),
+where the swing is the payload's about the formation. The last stdout line is one JSON object
+with ``--json``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from rich.console import Console
+from rich.progress import Progress, TaskID
 
 METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead")
 
@@ -53,6 +58,16 @@ def add_plan_parser(subparsers: Any) -> None:
     )
     swing.add_argument(
         "--max-rollouts", type=int, default=300, help="nelder-mead: flights allowed for learning"
+    )
+    swing.add_argument(
+        "--payload",
+        choices=["slung", "shared"],
+        default="slung",
+        help="slung: one vehicle, 0.1 kg on 0.6 m; shared: --vehicles in a ring (radius 0.85 m) "
+        "carrying one 0.2 kg payload on 1.2 m cables (methods cubic and nelder-mead)",
+    )
+    swing.add_argument(
+        "--vehicles", type=int, default=4, help="shared payload: vehicles carrying it (2-4)"
     )
     swing.add_argument("--plot", type=Path, default=None, metavar="PATH.png")
     swing.add_argument(
@@ -92,7 +107,7 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
     # Imported here so `loadlift --help` stays fast (numba compiles on first use).
     from groundstation.planning.cubic import cubic_chain
     from groundstation.planning.dp import plan_dp, plan_dp_closed_loop
-    from groundstation.planning.evaluate import InProcessPlant, evaluate_log
+    from groundstation.planning.evaluate import InProcessPlant, Plant, evaluate_log
     from groundstation.planning.nelder_mead import NelderMeadConfig, plan_nelder_mead
     from groundstation.planning.shaping import ShaperKind, plan_shaped
     from groundstation.planning.swing import (
@@ -114,6 +129,14 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
             )
         if args.max_rollouts < 10:
             raise ValueError(f"--max-rollouts must be >= 10, got {args.max_rollouts}")
+        shared = args.payload == "shared"
+        if shared and args.method not in ("cubic", "nelder-mead"):
+            raise ValueError(
+                f"--payload shared takes --method cubic or nelder-mead, got {args.method} (the "
+                "model-based planners model one slung load; nelder-mead learns on the fleet)"
+            )
+        if shared and not 2 <= args.vehicles <= 4:
+            raise ValueError(f"--vehicles must be 2..4 with --payload shared, got {args.vehicles}")
         problem = SwingFreeProblem.reference_maneuver(args.distance_m, args.duration_s)
         error = args.cable_length_error
         model = LoadSwingModel.from_plant(
@@ -123,7 +146,13 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
         print(f"loadlift plan swing-free: error: {failure}", file=sys.stderr)
         return 2
 
-    plant = InProcessPlant(hummingbird, REFERENCE_SLUNG_LOAD)
+    plant: Plant
+    if shared:
+        from groundstation.planning.payload_plant import SharedPayloadPlant
+
+        plant = SharedPayloadPlant(hummingbird, vehicles=args.vehicles)
+    else:
+        plant = InProcessPlant(hummingbird, REFERENCE_SLUNG_LOAD)
     points = problem.points()
     cubic = cubic_chain(points[0], points[1:], problem.segment_duration_s)
     started = time.perf_counter()
@@ -140,7 +169,18 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
     elif args.method == "dp":
         result = plan_dp(problem, model)
     else:
-        result = plan_nelder_mead(problem, plant, NelderMeadConfig(max_rollouts=args.max_rollouts))
+        # The shared payload's slowest swing is the formation's sway, ~1.3 rad/s, still
+        # settling seconds after the move: weigh a longer window, scale rates by that mode.
+        config = (
+            NelderMeadConfig(
+                max_rollouts=args.max_rollouts, value_window_s=5.0, swing_frequency_rad_s=1.3
+            )
+            if shared
+            else NelderMeadConfig(max_rollouts=args.max_rollouts)
+        )
+        with Progress(console=Console(stderr=True), transient=True) as progress:
+            task = progress.add_task("nelder-mead rollouts", total=args.max_rollouts)
+            result = plan_nelder_mead(problem, _Counted(plant, progress, task), config)
     plan_time_s = time.perf_counter() - started
 
     logs = plant.evaluate([cubic, result.trajectory], hold_s=5.0)
@@ -161,7 +201,10 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
         "duration_s": args.duration_s,
         "cable_length_error": error,
         "model_free": args.method == "nelder-mead",
+        "payload": args.payload,
     }
+    if shared:
+        summary["vehicles"] = args.vehicles
     if args.method == "dp":
         summary["dp_model"] = args.dp_model
     if args.plot is not None:
@@ -188,6 +231,20 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
         for key, value in summary.items():
             print(f"{key:28s} {value}")
     return 0
+
+
+class _Counted:
+    """A ``Plant`` that advances a progress bar by every flight it makes."""
+
+    def __init__(self, plant: Any, progress: Progress, task: TaskID) -> None:
+        self._plant = plant
+        self._progress = progress
+        self._task = task
+
+    def evaluate(self, trajectories: Any, hold_s: float) -> Any:
+        logs = self._plant.evaluate(trajectories, hold_s)
+        self._progress.advance(self._task, len(trajectories))
+        return logs
 
 
 def plot_flights(path: Path, logs: list[Any], method: str) -> None:

@@ -112,12 +112,24 @@ class PayloadFleet:
 
     def advance(self, n_steps: int) -> None:
         """``n_steps`` plant steps of every vehicle and the payload, coupled at each step."""
+        self._run(np.stack([v.setpoint for v in self.vehicles])[:, None, :], int(n_steps))
+
+    def fly(self, references: np.ndarray, steps_per_sample: int) -> tuple[np.ndarray, np.ndarray]:
+        """Fly (N, K, NSP) setpoints, each held ``steps_per_sample`` steps; returns the payload
+        positions (K, 3) and the vehicles' suspension points (N, K, 3) after each sample."""
+        refs = np.ascontiguousarray(references, dtype=float)
+        if refs.ndim != 3 or refs.shape[0] != len(self.vehicles) or refs.shape[2] != ctl.NSP:
+            raise ValueError(
+                f"references must be ({len(self.vehicles)}, samples, {ctl.NSP}), got {refs.shape}"
+            )
+        return self._run(refs, int(steps_per_sample))
+
+    def _run(self, references: np.ndarray, steps_per_sample: int) -> tuple[np.ndarray, np.ndarray]:
         vehicles = self.vehicles
         xs = np.stack([v.plant.state_vector for v in vehicles])
         ps = np.stack([v.plant.param_vector for v in vehicles])
         css = np.stack([v.controller_state for v in vehicles])
         cps = np.stack([v.controller_params for v in vehicles])
-        sps = np.stack([v.setpoint for v in vehicles])
         body = self.body
         state = np.concatenate([body.position_ned_m, body.velocity_ned_m_s])
         ground = body.ground_z_ned_m
@@ -132,13 +144,16 @@ class PayloadFleet:
                 0.0 if ground is None else 1.0,
             ]
         )
-        step_index = _advance_coupled(
+        samples = references.shape[1]
+        payload_log = np.empty((samples, 3))
+        attach_log = np.empty((len(vehicles), samples, 3))
+        step_index = _fly_coupled(
             xs,
             ps,
             css,
             cps,
-            sps,
-            int(n_steps),
+            references,
+            steps_per_sample,
             self.dt_s,
             vehicles[0].decimation,
             vehicles[0]._step_index,
@@ -146,16 +161,21 @@ class PayloadFleet:
             constants,
             self._cable_forces,
             body.tensions_n,
+            payload_log,
+            attach_log,
         )
+        steps = samples * steps_per_sample
         for i, vehicle in enumerate(vehicles):
             vehicle.plant.state_vector[:] = xs[i]
             vehicle.plant.param_vector[:] = ps[i]
             vehicle.controller_state[:] = css[i]
+            vehicle.setpoint[:] = references[i, -1]
             vehicle._step_index = step_index
-            vehicle.plant.t_s += n_steps * self.dt_s
+            vehicle.plant.t_s += steps * self.dt_s
         body.position_ned_m[:] = state[:3]
         body.velocity_ned_m_s[:] = state[3:]
-        body.t_s += n_steps * self.dt_s
+        body.t_s += steps * self.dt_s
+        return payload_log, attach_log
 
     def cable_samples(self) -> list[CableSample]:
         attach, _ = self.attachment_points()
@@ -174,6 +194,50 @@ class PayloadFleet:
     def swing_angle_rad(self) -> float:
         attach, _ = self.attachment_points()
         return self.body.swing_angle_rad(attach)
+
+
+@njit(cache=True)
+def _fly_coupled(
+    xs: np.ndarray,
+    ps: np.ndarray,
+    css: np.ndarray,
+    cps: np.ndarray,
+    references: np.ndarray,
+    steps_per_sample: int,
+    dt: float,
+    decimation: int,
+    step_index: int,
+    body: np.ndarray,
+    constants: np.ndarray,
+    cable_forces: np.ndarray,
+    tensions: np.ndarray,
+    payload_log: np.ndarray,
+    attach_log: np.ndarray,
+) -> int:
+    point = np.empty(3)
+    for k in range(references.shape[1]):
+        step_index = _advance_coupled(
+            xs,
+            ps,
+            css,
+            cps,
+            references[:, k, :],
+            steps_per_sample,
+            dt,
+            decimation,
+            step_index,
+            body,
+            constants,
+            cable_forces,
+            tensions,
+        )
+        for a in range(3):
+            payload_log[k, a] = body[a]
+        for i in range(xs.shape[0]):
+            dyn.suspension_point_ned(xs[i], ps[i], point)
+            for a in range(3):
+                attach_log[i, k, a] = point[a]
+    return step_index
 
 
 # Payload constants vector layout (the compiled coupling takes flat arrays).

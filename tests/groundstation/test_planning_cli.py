@@ -138,3 +138,21 @@ def test_analyze_rejects_bad_files(tmp_path: Path, capsys: pytest.CaptureFixture
     words.write_text("t,phi,theta\n" + "0,a,b\n" * 10)
     assert run(["analyze", "psd", str(words)]) == 2
     assert run(["analyze", "psd", str(tmp_path / "missing.csv")]) == 2
+
+
+def test_shared_payload_nelder_mead_beats_the_cubic(capsys: pytest.CaptureFixture[str]) -> None:
+    # A short learning budget: the full one (300 rollouts) is the benchmark figure.
+    argv = ["plan", "swing-free", "--payload", "shared", "--vehicles", "3"]
+    assert run([*argv, "--method", "nelder-mead", "--max-rollouts", "40", "--json"]) == 0
+    summary = last_json(capsys)
+    assert summary["payload"] == "shared" and summary["vehicles"] == 3
+    assert summary["rollouts"] <= 40
+    assert 0.0 < float(summary["residual_ratio"]) < 0.7  # type: ignore[arg-type]
+    assert float(summary["cubic_residual_swing_deg"]) > 0.5  # type: ignore[arg-type]
+
+
+def test_shared_payload_refuses_the_model_based_planners(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert run(["plan", "swing-free", "--payload", "shared", "--method", "dp"]) == 2
+    assert "--payload shared takes --method cubic or nelder-mead" in capsys.readouterr().err

@@ -145,3 +145,27 @@ def test_world_config_checks_the_payload_geometry() -> None:
             shared_payload=SharedPayload(cable_length_m=0.6),
             load=LoadKind.NONE,
         )
+
+
+def test_planning_plant_starts_from_a_settled_formation() -> None:
+    from groundstation.planning.cubic import cubic_chain
+    from groundstation.planning.payload_plant import SharedPayloadPlant
+
+    plant = SharedPayloadPlant(vehicles=3)
+    start = np.array([0.0, 0.0, -1.5])
+    fleet = plant.settled(start)
+    attach, _ = fleet.attachment_points()
+    np.testing.assert_allclose(attach.mean(axis=0), start, atol=0.02)
+    np.testing.assert_allclose(fleet.body.position_ned_m[:2], start[:2], atol=1e-3)
+    assert math.degrees(fleet.swing_angle_rad()) < 0.05
+    # Hovering in place, nothing swings; a cubic move leaves the payload swinging.
+    still, moved = plant.evaluate(
+        [
+            cubic_chain(start, start[None, :] + 1e-9, 4.0),
+            cubic_chain(start, np.array([[2.0, 0.0, -1.5]]), 4.0),
+        ],
+        hold_s=5.0,
+    )
+    assert np.degrees(np.abs(still.load_angles_rad)).max() < 0.05
+    assert np.degrees(np.abs(moved.load_angles_rad)).max() > 0.5
+    assert plant.rollouts == 2

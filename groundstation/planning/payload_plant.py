@@ -1,0 +1,135 @@
+"""The planners' ``Plant`` for a payload shared by several vehicles (seed section 7.2).
+
+N vehicles in a ring formation around the trajectory carry one payload on a cable each
+(``sim_link``'s ``PayloadFleet``: the same plant as ``python -m sim_link --load shared``). Each
+vehicle flies the trajectory plus its ring offset, as followers in a synchronized formation
+do. The flight log's "load angles" are the payload's swing: the direction from the formation's
+centroid (of the suspension points) to the payload, as angles (phi, theta) from the vertical in
+the seed's convention (e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]), here in the
+world frame; the logged position is that centroid's.
+
+Every flight starts from the same settled hover (the vehicles' integrators have taken up the
+payload), computed once per start point.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from groundstation.planning.evaluate import FlightLog, sample_trajectory
+from sim_link.autopilot.payload_fleet import PayloadFleet
+from sim_link.autopilot.vehicle_sim import trajectory_setpoints
+from sim_link.physics.params import QuadrotorParams, hummingbird
+from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
+from vehicle.interface import Trajectory
+
+SETTLE_S = 30.0  # the PX4-like velocity integrators need ~20 s to take up the cable pull
+
+
+class SharedPayloadPlant:
+    """``Plant`` (see ``evaluate``) flying a ring of ``vehicles`` with a shared payload."""
+
+    def __init__(
+        self,
+        params: QuadrotorParams = hummingbird,
+        payload: SharedPayload | None = None,
+        vehicles: int = 4,
+        ring_radius_m: float = 0.85,
+        sample_period_s: float = 0.02,
+        dt_s: float = 0.001,
+    ) -> None:
+        if not 2 <= vehicles <= 4:
+            raise ValueError(f"a shared payload is carried by 2..4 vehicles here, got {vehicles}")
+        self.params = params
+        self.payload = payload or SharedPayload()
+        self.offsets_ned_m = ring_positions_ned_m(vehicles, ring_radius_m)
+        self.sample_period_s = sample_period_s
+        self.dt_s = dt_s
+        steps = sample_period_s / dt_s
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"sample_period_s must be a multiple of dt_s, got {sample_period_s}")
+        self.steps_per_sample = round(steps)
+        self.rollouts = 0
+        self._settled: dict[tuple[float, float, float], PayloadFleet] = {}
+
+    def settled(self, start_ned_m: Sequence[float]) -> PayloadFleet:
+        """A copy of the fleet hovering in formation at ``start_ned_m``, payload at rest."""
+        key = (float(start_ned_m[0]), float(start_ned_m[1]), float(start_ned_m[2]))
+        if key not in self._settled:
+            start = np.array(key)
+            fleet = PayloadFleet.create(
+                self.params,
+                self.payload,
+                self.offsets_ned_m + start,
+                payload_start_ned_m=tuple(start + (0.0, 0.0, self._hanging_depth_m())),
+                dt_s=self.dt_s,
+                ground_z_ned_m=None,
+            )
+            hold = self._references(np.tile(start, (1, 1)), np.zeros((1, 3)), np.zeros((1, 3)))
+            samples = round(SETTLE_S / self.sample_period_s)
+            fleet.fly(np.repeat(hold, samples, axis=1), self.steps_per_sample)
+            self._settled[key] = fleet
+        return copy.deepcopy(self._settled[key])
+
+    def evaluate(self, trajectories: Sequence[Trajectory], hold_s: float) -> list[FlightLog]:
+        if not (math.isfinite(hold_s) and hold_s >= 0.0):
+            raise ValueError(f"hold_s must be finite and >= 0, got {hold_s!r}")
+        flights = []
+        dt = self.sample_period_s
+        for trajectory in trajectories:
+            samples = math.ceil((trajectory.duration_s + hold_s) / dt - 1e-9) + 1
+            t_ref = np.arange(samples) * dt
+            position, velocity, acceleration = sample_trajectory(trajectory, t_ref)
+            fleet = self.settled(position[0])
+            payload, attach = fleet.fly(
+                self._references(position, velocity, acceleration), self.steps_per_sample
+            )
+            self.rollouts += 1
+            centroid = attach.mean(axis=0)
+            angles = swing_angles_rad(payload - centroid)
+            t_log = t_ref + dt  # the state after each held sample
+            reference, _, _ = sample_trajectory(trajectory, t_log)
+            flights.append(
+                FlightLog(
+                    trajectory_id=trajectory.trajectory_id,
+                    t_s=t_log,
+                    move_end_s=trajectory.duration_s,
+                    reference_position_ned_m=reference,
+                    position_ned_m=centroid,
+                    velocity_ned_m_s=np.gradient(centroid, dt, axis=0),
+                    load_angles_rad=angles,
+                    load_rates_rad_s=np.gradient(angles, dt, axis=0),
+                )
+            )
+        return flights
+
+    def _references(
+        self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray
+    ) -> np.ndarray:
+        """(N, K, NSP): the trajectory shifted by each vehicle's ring offset."""
+        return np.stack(
+            [
+                trajectory_setpoints(position + offset, velocity, acceleration)
+                for offset in self.offsets_ned_m
+            ]
+        )
+
+    def _hanging_depth_m(self) -> float:
+        radius = float(np.linalg.norm(self.offsets_ned_m[0, :2]))
+        return math.sqrt(max(self.payload.cable_length_m**2 - radius**2, 0.01))
+
+
+def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
+    """(K, 2) (phi, theta) of (K, 3) vectors from the suspension centroid to the payload."""
+    distance = np.linalg.norm(below_ned_m, axis=1, keepdims=True)
+    e = below_ned_m / np.maximum(distance, 1e-9)
+    phi = -np.arcsin(np.clip(e[:, 1], -1.0, 1.0))
+    theta = np.arctan2(e[:, 0], e[:, 2])
+    return np.stack([phi, theta], axis=1)
+
+
+__all__ = ["SharedPayloadPlant", "swing_angles_rad"]
