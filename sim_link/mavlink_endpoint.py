@@ -41,6 +41,7 @@ from sim_link.autopilot.px4 import (
     StatusText,
 )
 from sim_link.physics import dynamics as dyn
+from sim_link.physics.shared_payload import SharedPayload
 from sim_link.signing import SignatureCheck, Verdict, signing_timestamp
 
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -262,6 +263,8 @@ class VehicleEndpoint:
         # Wall-clock arrival of every accepted offboard setpoint, for the link benchmark.
         self.setpoint_arrivals_s: deque[float] = deque(maxlen=200_000)
         self._arrival_unix_s = math.nan  # kernel receive time of the datagram being handled
+        # Set by the world when this vehicle carries a share of a shared payload.
+        self.shared_payload: SharedPayload | None = None
         self._battery_used_mah = 0.0
         self._last_energy_t = 0.0
         self._last_warning_s: dict[str, float] = {}
@@ -518,7 +521,33 @@ class VehicleEndpoint:
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._send_autopilot_version(link)
             return CommandOutcome(Result.ACCEPTED)
+        if command == mavlink.MAV_CMD_INJECT_FAILURE:
+            return self._inject_failure(params)
         return CommandOutcome(Result.UNSUPPORTED, f"command {command} not supported")
+
+    def _inject_failure(self, params: list[float]) -> CommandOutcome:
+        """MAV_CMD_INJECT_FAILURE as PX4 handles it for motors: param1 FAILURE_UNIT, param2
+        FAILURE_TYPE (OK or OFF), param3 instance (0: all motors, else motor 1-4); refused
+        unless SYS_FAILURE_EN is 1."""
+        if self.autopilot.param("SYS_FAILURE_EN") < 0.5:
+            return CommandOutcome(Result.DENIED, "Failure injection disabled (SYS_FAILURE_EN)")
+        unit, kind, instance = (int(v) if math.isfinite(v) else -1 for v in params[:3])
+        if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
+            return CommandOutcome(Result.UNSUPPORTED, f"failure unit {unit} not simulated")
+        if kind not in (mavlink.FAILURE_TYPE_OK, mavlink.FAILURE_TYPE_OFF):
+            return CommandOutcome(Result.UNSUPPORTED, f"failure type {kind} not simulated")
+        if not 0 <= instance <= 4:
+            return CommandOutcome(Result.DENIED, f"motor instance must be 0-4, got {instance}")
+        failed = 1.0 if kind == mavlink.FAILURE_TYPE_OFF else 0.0
+        motors = range(4) if instance == 0 else (instance - 1,)
+        for index in motors:
+            self.autopilot.vehicle.plant.param_vector[dyn.P_MOTOR_FAILED + index] = failed
+        state = "off" if failed else "ok"
+        label = "all" if instance == 0 else str(instance)
+        self.autopilot.events.append(
+            StatusText(MAV_SEVERITY_WARNING, f"Failure injected: motor {label} {state}")
+        )
+        return CommandOutcome(Result.ACCEPTED)
 
     def _set_interval(
         self, link: Link, message_id: float, interval_us: float, t_s: float
@@ -999,26 +1028,39 @@ class VehicleEndpoint:
             return mavlink.MAVLink_system_time_message(int(self._wall_clock() * 1e6), boot_ms)
         if name == "LOAD":
             p = vehicle.plant.param_vector
-            if p[dyn.P_LOAD_MASS] <= 0.0:
+            cable = vehicle.cable_sample
+            if cable is not None and self.shared_payload is not None:
+                # This vehicle's cable to the shared payload, and the payload itself.
+                data = [
+                    *cable.angles_rad,
+                    *cable.rates_rad_s,
+                    *cable.payload_position_ned_m,
+                    *cable.payload_velocity_ned_m_s,
+                    1.0 if cable.taut else 0.0,
+                    self.shared_payload.cable_length_m,
+                    self.shared_payload.mass_kg,
+                ]
+            elif p[dyn.P_LOAD_MASS] > 0.0:
+                pos = np.empty(3)
+                vel = np.empty(3)
+                dyn.load_kinematics(x, p, pos, vel)
+                data = [
+                    x[dyn.LOAD_PHI],
+                    x[dyn.LOAD_THETA],
+                    x[dyn.LOAD_DPHI],
+                    x[dyn.LOAD_DTHETA],
+                    pos[0],
+                    pos[1],
+                    pos[2],
+                    vel[0],
+                    vel[1],
+                    vel[2],
+                    x[dyn.LOAD_TAUT],
+                    p[dyn.P_CABLE],
+                    p[dyn.P_LOAD_MASS],
+                ]
+            else:
                 return None
-            pos = np.empty(3)
-            vel = np.empty(3)
-            dyn.load_kinematics(x, p, pos, vel)
-            data = [
-                x[dyn.LOAD_PHI],
-                x[dyn.LOAD_THETA],
-                x[dyn.LOAD_DPHI],
-                x[dyn.LOAD_DTHETA],
-                pos[0],
-                pos[1],
-                pos[2],
-                vel[0],
-                vel[1],
-                vel[2],
-                x[dyn.LOAD_TAUT],
-                p[dyn.P_CABLE],
-                p[dyn.P_LOAD_MASS],
-            ]
             data += [0.0] * (58 - len(data))
             return mavlink.MAVLink_debug_float_array_message(
                 time_usec=int(self._wall_clock() * 1e6),

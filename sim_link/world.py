@@ -15,13 +15,19 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
 
 from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains
+from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.px4 import AutopilotParams, Px4Autopilot
 from sim_link.autopilot.vehicle_sim import SimulatedVehicle
-from sim_link.mavlink_endpoint import Home, VehicleEndpoint
+from sim_link.faults import FaultController, FaultyEndpoint, parse_fault
+from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, _vector3, preset
+from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 
 MAX_VEHICLES = 16
 
@@ -54,6 +60,13 @@ class WorldConfig:
     controller: ControllerKind = ControllerKind.CASCADE  # flight-control law of every vehicle
     law_gains: LawGains | None = None  # gains of a non-cascade law (its defaults when None)
     mavlink_signing_key: bytes | None = None  # MAVLink 2 signing on every link (32 bytes)
+    faults: tuple[str, ...] = ()  # fault SPECs (sim_link.faults), @t= in simulated seconds
+    fault_port: int | None = None  # UDP port on 127.0.0.1 for live fault SPECs
+    events_path: Path | None = None  # JSON-lines log of faults, mode changes and poses
+    # One payload carried by every vehicle on its own cable (load must then be NONE); the
+    # vehicles start on a ring of this radius around home, the payload on the ground below.
+    shared_payload: SharedPayload | None = None
+    payload_ring_radius_m: float = 0.85
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicles <= MAX_VEHICLES:
@@ -75,6 +88,23 @@ class WorldConfig:
                     f"{self.controller.value}"
                 )
         self.make_load()  # raises ValueError naming the load field
+        if self.shared_payload is not None:
+            if self.load != LoadKind.NONE:
+                raise ValueError("a shared payload replaces the vehicles' own loads: use load none")
+            radius = self.payload_ring_radius_m
+            if not (math.isfinite(radius) and 0.3 <= radius <= 10.0):
+                raise ValueError(f"payload_ring_radius_m must be in [0.3, 10], got {radius}")
+            if self.vehicles > 1 and self.shared_payload.cable_length_m < 1.1 * radius:
+                raise ValueError(
+                    f"shared payload cable_length_m ({self.shared_payload.cable_length_m}) must be "
+                    f">= 1.1 x payload_ring_radius_m ({radius}) to lift the payload"
+                )
+        for text in self.faults:
+            spec = parse_fault(text)  # FaultError (a ValueError) names the field
+            if not spec.kind.in_plant:
+                raise ValueError(f"fault {text!r}: {spec.kind.value} is a launcher fault")
+            if not 1 <= (spec.vehicle_id or 0) <= self.vehicles:
+                raise ValueError(f"fault {text!r}: vehicle must be 1..{self.vehicles}")
         steps = self.tick_s / self.dt_s
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(
@@ -112,8 +142,15 @@ class World:
         self.config = config
         self.t_s = 0.0
         self.overruns = 0
-        self.endpoints: list[VehicleEndpoint] = []
+        self.endpoints: list[FaultyEndpoint] = []
+        self.faults: FaultController | None = None
         self._steps_per_tick = round(config.tick_s / config.dt_s)
+        self.fleet: PayloadFleet | None = None
+        payload = config.shared_payload
+        if payload is not None:
+            starts = ring_positions_ned_m(config.vehicles, config.payload_ring_radius_m)
+        else:
+            starts = np.array([(0.0, config.spacing_m * i, 0.0) for i in range(config.vehicles)])
         try:
             for i in range(config.vehicles):
                 vehicle = SimulatedVehicle(
@@ -124,11 +161,12 @@ class World:
                     config.dt_s,
                     controller=config.controller,
                     law_gains=config.law_gains,
+                    carried_mass_kg=0.0 if payload is None else payload.mass_kg / config.vehicles,
                 )
-                vehicle.reset((0.0, config.spacing_m * i, 0.0))
+                vehicle.reset(starts[i])
                 autopilot = Px4Autopilot(vehicle, config.autopilot)
                 self.endpoints.append(
-                    VehicleEndpoint(
+                    FaultyEndpoint(
                         i,
                         autopilot,
                         config.home,
@@ -141,6 +179,18 @@ class World:
                         signing_key=config.mavlink_signing_key,
                     )
                 )
+            if payload is not None:
+                self.fleet = PayloadFleet(
+                    [endpoint.autopilot.vehicle for endpoint in self.endpoints], payload
+                )
+                for endpoint in self.endpoints:
+                    endpoint.shared_payload = payload
+            self.faults = FaultController(
+                self.endpoints,
+                tuple(parse_fault(text) for text in config.faults),
+                config.fault_port,
+                config.events_path,
+            )
         except BaseException:
             self.close()
             raise
@@ -148,6 +198,8 @@ class World:
         for endpoint in self.endpoints:
             for sock in endpoint.sockets():
                 self._selector.register(sock, selectors.EVENT_READ, endpoint)
+        if self.faults.sock is not None:
+            self._selector.register(self.faults.sock, selectors.EVENT_READ, None)
 
     def __enter__(self) -> World:
         return self
@@ -161,20 +213,32 @@ class World:
             selector.close()
         for endpoint in self.endpoints:
             endpoint.close()
+        if self.faults is not None:
+            self.faults.close()
 
     def tick(self) -> None:
         """Advance the whole world by one tick of simulated time and publish telemetry."""
         for endpoint in self.endpoints:
             endpoint.autopilot.update(self.t_s)
-        for endpoint in self.endpoints:
-            endpoint.autopilot.vehicle.advance(self._steps_per_tick)
+        if self.fleet is not None:
+            self.fleet.advance(self._steps_per_tick)
+            self.fleet.cable_samples()
+        else:
+            for endpoint in self.endpoints:
+                endpoint.autopilot.vehicle.advance(self._steps_per_tick)
         self.t_s += self.config.tick_s
         for endpoint in self.endpoints:
             endpoint.publish(self.t_s)
+        if self.faults is not None:
+            self.faults.tick(self.t_s)
 
     def service_sockets(self, timeout_s: float) -> None:
         for key, _ in self._selector.select(max(0.0, timeout_s)):
-            endpoint: VehicleEndpoint = key.data
+            endpoint: FaultyEndpoint | None = key.data
+            if endpoint is None:
+                if self.faults is not None:
+                    self.faults.service(self.t_s)
+                continue
             endpoint.receive(key.fileobj, self.t_s)  # type: ignore[arg-type]
 
     def run(self, stop: threading.Event) -> None:
@@ -188,10 +252,15 @@ class World:
             self.tick()
             target = wall_start + (self.t_s - sim_start) / speed
             while True:
-                remaining = target - time.monotonic()
+                now = time.monotonic()
+                remaining = target - now
                 if remaining <= 0.0:
                     break
-                self.service_sockets(remaining)
+                # Delayed datagrams (link faults) go out on time, not at the next tick.
+                due = min(e.next_due_s() for e in self.endpoints)
+                self.service_sockets(min(remaining, max(0.0, due - now)))
+                for endpoint in self.endpoints:
+                    endpoint.pump(self.t_s)
             self.service_sockets(0.0)
             if time.monotonic() - target > 0.25:
                 # Fell behind (machine busy): resynchronize rather than sprint to catch up.
@@ -211,7 +280,23 @@ class World:
                     "setpoint_timing": endpoint.setpoint_timing(),
                 }
             )
-        return {"t_s": round(self.t_s, 3), "overruns": self.overruns, "vehicles": vehicles}
+        faults: dict[str, object] = {}
+        if self.faults is not None and (self.faults.applied or self.faults.link_stats()):
+            faults = {"applied": self.faults.applied, "link": self.faults.link_stats()}
+        payload: dict[str, object] = {}
+        if self.fleet is not None:
+            body = self.fleet.body
+            payload = {
+                "position_ned_m": [round(float(v), 3) for v in body.position_ned_m],
+                "tensions_n": [round(float(v), 3) for v in body.tensions_n],
+            }
+        return {
+            "t_s": round(self.t_s, 3),
+            "overruns": self.overruns,
+            "vehicles": vehicles,
+            **({"faults": faults} if faults else {}),
+            **({"shared_payload": payload} if payload else {}),
+        }
 
 
 def main(config: WorldConfig) -> None:
@@ -233,13 +318,21 @@ def main(config: WorldConfig) -> None:
                 for e in world.endpoints
             )
             signing = ", MAVLink signing on" if config.mavlink_signing_key else ""
+            payload = config.shared_payload
+            load = (
+                f"shared payload {payload.mass_kg:g} kg on {payload.cable_length_m:g} m cables"
+                if payload is not None
+                else config.load.value
+            )
             print(
-                f"sim_link: {config.vehicles} vehicle(s), load {config.load.value}, "
+                f"sim_link: {config.vehicles} vehicle(s), load {load}, "
                 f"controller {config.controller.value}, speed x{config.speed}{signing}; {ports}",
                 file=sys.stderr,
                 flush=True,
             )
             world.run(stop)
+            if world.faults is not None:
+                world.faults.events.write("stop", world.t_s, stats=world.stats())
             print(
                 f"sim_link: stopped at t={world.t_s:.2f} s; {world.stats()}",
                 file=sys.stderr,
