@@ -149,6 +149,8 @@ def run_sitl(config: SitlConfig) -> int:
                     str(mission.plant.load_mass_kg),
                     "--cable-length-m",
                     str(mission.plant.cable_length_m),
+                    "--payload-ring-radius-m",
+                    str(mission.plant.payload_ring_radius_m),
                     "--controller",
                     mission.plant.controller,
                     "--offboard-port-base",

@@ -18,12 +18,13 @@ from typing import Any
 from groundstation.consensus.spec import ConsensusSpec, parse_consensus
 from sim_link.autopilot.laws import ControllerKind
 from sim_link.physics.params import FixedLoad, SlungLoad
+from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 from vehicle.interface import Limits
 
 TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead", "navigate", "file")
 NAVIGATION_CASES = ("swing-free", "fastest", "planner-current", "planner-next")
 DP_MODELS = ("kinematic", "closed-loop")
-LOAD_KINDS = ("none", "fixed", "slung")
+LOAD_KINDS = ("none", "fixed", "slung", "shared")  # shared: one payload, a cable per vehicle
 MAX_OBSTACLES = 256
 
 
@@ -37,9 +38,17 @@ class PlantSpec:
     load_mass_kg: float = 0.1
     cable_length_m: float = 0.6
     controller: str = "cascade"  # sim_link's flight-control law (`loadlift sitl`)
+    payload_ring_radius_m: float = 0.85  # shared: the ring the vehicles start on around home
+
+    def shared_payload(self) -> SharedPayload | None:
+        """load "shared": one payload of ``load_mass_kg`` on a ``cable_length_m`` cable from each
+        vehicle (sim_link ``--load shared``)."""
+        if self.load != "shared":
+            return None
+        return SharedPayload(mass_kg=self.load_mass_kg, cable_length_m=self.cable_length_m)
 
     def make_load(self) -> SlungLoad | FixedLoad | None:
-        """The load as the planners model it (and sim_link simulates it)."""
+        """Each vehicle's own load as the planners model it (and sim_link simulates it)."""
         if self.load == "slung":
             return SlungLoad(self.load_mass_kg, self.cable_length_m)
         if self.load == "fixed":
@@ -158,7 +167,11 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     description = str(data.get("description", ""))
 
     plant_table = reader.table(data, "plant", required=False)
-    reader.keys(plant_table, "plant", {"load", "load_mass_kg", "cable_length_m", "controller"})
+    reader.keys(
+        plant_table,
+        "plant",
+        {"load", "load_mass_kg", "cable_length_m", "controller", "payload_ring_radius_m"},
+    )
     controller = plant_table.get("controller", "cascade")
     controllers = [kind.value for kind in ControllerKind]
     if controller not in controllers:
@@ -176,7 +189,16 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
         load_mass_kg=reader.number(plant_table, "plant.load_mass_kg", 0.1, low=1e-3, high=5.0),
         cable_length_m=reader.number(plant_table, "plant.cable_length_m", 0.6, low=0.05, high=5.0),
         controller=controller,
+        payload_ring_radius_m=reader.number(
+            plant_table, "plant.payload_ring_radius_m", 0.85, low=0.3, high=10.0
+        ),
     )
+    if load == "shared" and plant.cable_length_m < 1.1 * plant.payload_ring_radius_m:
+        raise MissionError(
+            f"{source}: plant.cable_length_m: must be >= 1.1 x plant.payload_ring_radius_m "
+            f"({1.1 * plant.payload_ring_radius_m:.2f}) to lift the shared payload, got "
+            f"{plant.cable_length_m}"
+        )
 
     t = reader.table(data, "trajectory")
     reader.keys(
@@ -337,6 +359,8 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             [(v.id, v.parent, v.offset_ned_m) for v in vehicle_specs],
             reader.fail,
         )
+    if plant.load == "shared":
+        _check_shared_payload(source, plant, method, vehicle_specs)
     return Mission(
         name,
         description,
@@ -368,6 +392,29 @@ def _trajectory_file(value: object, source: str) -> str:
     except ValueError as error:
         raise MissionError(f"{source}: trajectory.file: {error}") from None
     return str(path)
+
+
+def _check_shared_payload(
+    source: str, plant: PlantSpec, method: str, vehicles: tuple[VehicleSpec, ...]
+) -> None:
+    """A shared payload hangs from vehicles that start on sim_link's ring and keep it: the
+    formation offsets must be the ring's, relative to the first vehicle."""
+    if method not in ("cubic", "nelder-mead"):
+        raise MissionError(
+            f"{source}: trajectory.method: with plant.load shared it must be cubic or "
+            f"nelder-mead (nelder-mead learns on the fleet), got {method!r}"
+        )
+    if not 2 <= len(vehicles) <= 4:
+        raise MissionError(f"{source}: vehicles: a shared payload needs 2..4, got {len(vehicles)}")
+    ring = ring_positions_ned_m(len(vehicles), plant.payload_ring_radius_m)
+    for index, vehicle in enumerate(vehicles):
+        expected = ring[index] - ring[0]
+        if max(abs(a - b) for a, b in zip(vehicle.offset_ned_m, expected, strict=True)) > 1e-3:
+            want = ", ".join(f"{v:.4f}" for v in expected)
+            raise MissionError(
+                f"{source}: vehicles[{index}].offset_ned_m: with a shared payload it must be the "
+                f"ring position relative to vehicle {vehicles[0].id}: [{want}]"
+            )
 
 
 class _Reader:

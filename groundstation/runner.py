@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -23,8 +23,12 @@ from groundstation.fleet import Fleet, FleetError
 from groundstation.link import FleetLink
 from groundstation.mission import Mission
 from groundstation.planning.dispatch import plan_trajectory, shifted
+from groundstation.planning.swing import SwingFreeProblem
 from sim_link.physics.params import hummingbird
 from vehicle.interface import Trajectory, VehicleMode
+
+if TYPE_CHECKING:
+    from groundstation.planning.payload_plant import SharedPayloadPlant
 
 RESIDUAL_WINDOW_S = 5.0
 
@@ -59,6 +63,15 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
 
         return plan_mission(mission, start_ned_m, trajectory_id).trajectory
     waypoints = [start_ned_m + np.array(w) for w in spec.waypoints_ned_m]
+    if mission.plant.load == "shared":
+        from groundstation.planning.payload_plant import plan_shared_payload
+
+        problem = SwingFreeProblem(
+            tuple(start_ned_m), tuple(tuple(w) for w in waypoints), spec.segment_duration_s
+        )
+        return plan_shared_payload(
+            spec.method, problem, shared_payload_plant(mission), trajectory_id
+        ).trajectory
     result = plan_trajectory(
         spec.method,
         start_ned_m,
@@ -70,6 +83,20 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
         trajectory_id=trajectory_id,
     )
     return result.trajectory
+
+
+def shared_payload_plant(mission: Mission) -> SharedPayloadPlant:
+    """The in-process fleet of a shared-payload mission (planning and its cubic baseline)."""
+    from groundstation.planning.payload_plant import SharedPayloadPlant
+
+    payload = mission.plant.shared_payload()
+    assert payload is not None
+    return SharedPayloadPlant(
+        hummingbird,
+        payload,
+        vehicles=len(mission.vehicles),
+        ring_radius_m=mission.plant.payload_ring_radius_m,
+    )
 
 
 SETTLED_SWING_DEG = 0.3

@@ -61,3 +61,29 @@ def min_separation(
         if distance[k] < best[0]:
             best = (float(distance[k]), (a, b), float(grid[k]))
     return best
+
+
+def payload_swing_rad(
+    payload_t_s: np.ndarray,
+    payload_ned_m: np.ndarray,
+    tracks: dict[int, tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """A shared payload's swing: the angle between the vertical and the line from the
+    vehicles' centroid (each track interpolated to the payload's sample times) to the payload.
+    Returns (times, angles) at the times every track covers."""
+    t = np.asarray(payload_t_s, dtype=float)
+    covered = np.ones(len(t), dtype=bool)
+    positions = []
+    for times, p in tracks.values():
+        times = np.asarray(times, dtype=float)
+        if len(times) < 2:
+            return np.zeros(0), np.zeros(0)
+        order = np.argsort(times)
+        times, p = times[order], np.asarray(p, dtype=float)[order]
+        covered &= (t >= times[0]) & (t <= times[-1])
+        positions.append(np.column_stack([np.interp(t, times, p[:, a]) for a in range(3)]))
+    if not positions:
+        return np.zeros(0), np.zeros(0)
+    below = np.asarray(payload_ned_m, dtype=float) - np.mean(positions, axis=0)
+    angles = np.arctan2(np.hypot(below[:, 0], below[:, 1]), below[:, 2])
+    return t[covered], angles[covered]

@@ -20,13 +20,20 @@ from typing import Any
 import numpy as np
 
 from groundstation.consensus.leader import VirtualLeader
-from groundstation.consensus.metrics import min_separation, sync_errors
+from groundstation.consensus.metrics import min_separation, payload_swing_rad, sync_errors
 from groundstation.consensus.spec import ConsensusSpec
 from groundstation.fleet import Fleet, FleetError
 from groundstation.link import FleetLink
 from groundstation.mission import Mission
 from groundstation.planning.dispatch import shifted
-from groundstation.runner import Progress, plan, summarize
+from groundstation.planning.evaluate import RESIDUAL_WINDOW_S
+from groundstation.runner import (
+    Progress,
+    plan,
+    shared_payload_plant,
+    summarize,
+    wait_loads_settled,
+)
 from vehicle.interface import (
     Command,
     CommandKind,
@@ -204,7 +211,12 @@ def run_consensus_mission(
         trajectory = plan(mission, predicted, spec.leader_id)
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
-        time.sleep(1.0)  # let the loads settle under the hover
+        shared = mission.plant.load == "shared"
+        progress.phase = "waiting for the load to settle"
+        if shared:
+            unsettled = _wait_payload_settled(link, ids)
+        else:
+            unsettled = [] if wait_loads_settled(link, ids) == [] else ["loads"]
         progress.phase = "consensus set-up"
         move_duration = trajectory.duration_s
         leader_trajectory = with_hold(
@@ -290,6 +302,20 @@ def run_consensus_mission(
                 mission, link, virtual, start, move_end, consensus_end, first, landed
             ),
         }
+        if shared:
+            summary.update(_payload_summary(mission, link, ids, move_end, predicted))
+            # Each vehicle's own "load angle" is its cable's, slanted by the ring: the payload's
+            # swing replaces the per-vehicle swing target.
+            summary["targets"].pop("follower_residual_swing<=2x_leader", None)
+            ratio = summary["payload_residual_vs_cubic"]
+            summary["targets"]["payload_residual<=0.05x_cubic"] = bool(
+                ratio is not None and ratio <= 0.05
+            )
+        if unsettled:
+            summary["warnings"] = [
+                "the load still swung more than 0.3 deg when the move started; the residual "
+                "swing includes it"
+            ]
     except (FleetError, ValueError, RuntimeError) as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
         progress.phase = "failed; landing"
@@ -308,6 +334,78 @@ def run_consensus_mission(
         refresher.join(timeout=1.0)
     progress.phase = "done" if summary["ok"] else "failed"
     return summary
+
+
+PAYLOAD_SETTLED_DEG = 0.3
+PAYLOAD_SETTLE_TIMEOUT_S = 40.0  # the PX4-like integrators take ~20 s to pull the ring out
+
+
+def _payload_track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
+    records = link.history(vehicle_id)
+    valid = [r.telemetry for r in records if r.telemetry.load_valid]
+    t = np.array([r.sample_unix_s for r in valid])
+    p = np.array([r.load_position_ned_m for r in valid]).reshape(-1, 3)
+    return t, p
+
+
+def _wait_payload_settled(link: FleetLink, ids: list[int]) -> list[str]:
+    """Wait until the shared payload has hung within 0.3 deg of the vertical below the
+    vehicles, and every vehicle is back within 5 cm of its hover point (the cables pull the
+    ring inwards until the velocity integrators take the pull up), for 2 s; returns
+    ["payload"] if not at the timeout."""
+    deadline = time.monotonic() + PAYLOAD_SETTLE_TIMEOUT_S
+    still_since = math.inf
+    while time.monotonic() < deadline:
+        now = time.time()
+        tracks = {i: _track(link, i) for i in ids}
+        payload_t, payload_p = _payload_track(link, ids[0])
+        recent = payload_t >= now - 0.5
+        _, angles = payload_swing_rad(payload_t[recent], payload_p[recent], tracks)
+        in_place = all(
+            (record := link.latest(i)) is not None
+            and float(
+                np.linalg.norm(
+                    np.subtract(
+                        record.telemetry.position_ned_m, record.telemetry.reference_position_ned_m
+                    )
+                )
+            )
+            < 0.05
+            for i in ids
+        )
+        if in_place and len(angles) and float(np.degrees(angles).max()) <= PAYLOAD_SETTLED_DEG:
+            still_since = min(still_since, now)
+            if now - still_since >= 2.0:
+                return []
+        else:
+            still_since = math.inf
+        time.sleep(0.2)
+    return ["payload"]
+
+
+def _payload_summary(
+    mission: Mission, link: FleetLink, ids: list[int], move_end: float, start_ned_m: np.ndarray
+) -> dict[str, Any]:
+    """The shared payload's residual swing through the stack, against the cubic's on the
+    in-process fleet (the issue's baseline)."""
+    from groundstation.planning.cubic import cubic_chain
+    from groundstation.planning.evaluate import evaluate_log
+
+    tracks = {i: _track(link, i) for i in ids}
+    payload_t, payload_p = _payload_track(link, ids[0])
+    times, angles = payload_swing_rad(payload_t, payload_p, tracks)
+    window = (times > move_end) & (times <= move_end + RESIDUAL_WINDOW_S)
+    residual = float(np.degrees(angles[window]).max()) if window.any() else math.nan
+    waypoints = np.array([start_ned_m + np.array(w) for w in mission.trajectory.waypoints_ned_m])
+    cubic = cubic_chain(start_ned_m, waypoints, mission.trajectory.segment_duration_s)
+    plant = shared_payload_plant(mission)
+    cubic_residual = evaluate_log(plant.evaluate([cubic], RESIDUAL_WINDOW_S)[0]).residual_swing_deg
+    ratio = residual / cubic_residual if cubic_residual > 0 else math.nan
+    return {
+        "payload_residual_swing_deg": _round(residual, 3),
+        "payload_cubic_residual_swing_deg": _round(cubic_residual, 3),
+        "payload_residual_vs_cubic": _round(ratio, 3),
+    }
 
 
 def _consensus_summary(

@@ -172,15 +172,12 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
     elif args.method == "dp":
         result = plan_dp(problem, model)
     else:
-        # The shared payload's slowest swing is the formation's sway, ~1.3 rad/s, still
-        # settling seconds after the move: weigh a longer window, scale rates by that mode.
-        config = (
-            NelderMeadConfig(
-                max_rollouts=args.max_rollouts, value_window_s=5.0, swing_frequency_rad_s=1.3
-            )
-            if shared
-            else NelderMeadConfig(max_rollouts=args.max_rollouts)
-        )
+        if shared:
+            from groundstation.planning.payload_plant import nelder_mead_config
+
+            config = nelder_mead_config(args.max_rollouts)
+        else:
+            config = NelderMeadConfig(max_rollouts=args.max_rollouts)
         with Progress(console=Console(stderr=True), transient=True) as progress:
             task = progress.add_task("nelder-mead rollouts", total=args.max_rollouts)
             result = plan_nelder_mead(problem, _Counted(plant, progress, task), config)

@@ -20,12 +20,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from groundstation.planning.cubic import cubic_chain
 from groundstation.planning.evaluate import FlightLog, sample_trajectory
+from groundstation.planning.nelder_mead import NelderMeadConfig, plan_nelder_mead
+from groundstation.planning.swing import PlanResult, SwingFreeProblem
 from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.vehicle_sim import trajectory_setpoints
 from sim_link.physics.params import QuadrotorParams, hummingbird
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
-from vehicle.interface import Trajectory
+from vehicle.interface import PolynomialTrajectory, Trajectory
 
 SETTLE_S = 30.0  # the PX4-like velocity integrators need ~20 s to take up the cable pull
 
@@ -123,6 +126,37 @@ class SharedPayloadPlant:
         return math.sqrt(max(self.payload.cable_length_m**2 - radius**2, 0.01))
 
 
+def nelder_mead_config(max_rollouts: int = 300) -> NelderMeadConfig:
+    """Nelder-Mead for the shared payload: its slowest swing is the formation's sway, about
+    1.3 rad/s and still settling seconds after the move, so the value window is longer and the
+    rates are scaled by that mode."""
+    return NelderMeadConfig(
+        max_rollouts=max_rollouts, value_window_s=5.0, swing_frequency_rad_s=1.3
+    )
+
+
+def plan_shared_payload(
+    method: str,
+    problem: SwingFreeProblem,
+    plant: SharedPayloadPlant,
+    trajectory_id: str,
+    max_rollouts: int = 300,
+) -> PlanResult:
+    """The leader's trajectory for a shared payload: ``cubic``, or ``nelder-mead`` learnt on
+    ``plant`` (the fleet in its formation around the trajectory; the physics does not depend on
+    where the formation is, so the trajectory may be the leader's or the centre's)."""
+    points = problem.points()
+    if method == "cubic":
+        return PlanResult("cubic", cubic_chain(points[0], points[1:], problem.segment_duration_s))
+    if method != "nelder-mead":
+        raise ValueError(f"a shared payload is planned with cubic or nelder-mead, not {method!r}")
+    result = plan_nelder_mead(problem, plant, nelder_mead_config(max_rollouts))
+    trajectory = result.trajectory
+    assert isinstance(trajectory, PolynomialTrajectory)
+    renamed = PolynomialTrajectory(trajectory_id, trajectory.breaks_s, trajectory.coefficients)
+    return PlanResult(result.method, renamed, result.iterations, result.rollouts, result.details)
+
+
 def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
     """(K, 2) (phi, theta) of (K, 3) vectors from the suspension centroid to the payload."""
     distance = np.linalg.norm(below_ned_m, axis=1, keepdims=True)
@@ -132,4 +166,9 @@ def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
     return np.stack([phi, theta], axis=1)
 
 
-__all__ = ["SharedPayloadPlant", "swing_angles_rad"]
+__all__ = [
+    "SharedPayloadPlant",
+    "nelder_mead_config",
+    "plan_shared_payload",
+    "swing_angles_rad",
+]

@@ -171,3 +171,44 @@ def test_sync_error_series_lands_in_the_recording(tmp_path: Path) -> None:
         "+ /plots/vehicle2/sync_error_m"
         in views["Consensus: sync error to leader + offset [m]"].contents
     )
+
+
+def test_payload_swing_is_the_angle_below_the_formation_centroid() -> None:
+    import math
+
+    import numpy as np
+
+    from groundstation.consensus.metrics import payload_swing_rad
+
+    t = np.array([0.0, 1.0, 2.0])
+    ring = {
+        1: (t, np.array([[1.0, 0.0, -2.0]] * 3)),
+        2: (t, np.array([[-1.0, 0.0, -2.0]] * 3)),
+    }
+    # Straight below the centroid, then 0.1 m north of it 1 m down: atan(0.1).
+    payload = np.array([[0.0, 0.0, -1.0], [0.1, 0.0, -1.0], [0.0, 0.1, -1.0]])
+    times, angles = payload_swing_rad(t, payload, ring)
+    np.testing.assert_allclose(times, t)
+    np.testing.assert_allclose(angles, [0.0, math.atan(0.1), math.atan(0.1)], atol=1e-12)
+
+
+def test_shared_payload_mission_offsets_must_be_the_ring() -> None:
+    import pytest
+
+    from groundstation.mission import MissionError, load_mission, parse_mission
+
+    mission = load_mission("consensus-payload")
+    assert mission.plant.load == "shared"
+    assert mission.plant.shared_payload() is not None
+    import tomllib
+    from importlib import resources
+
+    text = (resources.files("groundstation") / "config/missions/consensus-payload.toml").read_text()
+    data = tomllib.loads(text)
+    data["vehicles"][2]["offset_ned_m"] = [-1.9, 0.0, 0.0]
+    with pytest.raises(MissionError, match=r"vehicles\[2\]\.offset_ned_m: .*ring position"):
+        parse_mission(data, "bad.toml")
+    data = tomllib.loads(text)
+    data["trajectory"]["method"] = "dp"
+    with pytest.raises(MissionError, match=r"trajectory\.method: with plant\.load shared"):
+        parse_mission(data, "bad.toml")
