@@ -6,7 +6,7 @@ leader = 1                  # a vehicle id, or "virtual" (the ground station fli
 s1_m_s2 = 2.4               # eq. 7.4; s1 > s2 + a_max, s2 > a_max
 s2_m_s2 = 1.2
 leader_max_acceleration_m_s2 = 1.0
-boundary_position_m = 1.0   # 0 = the ideal sgn
+boundary_position_m = 3.0   # 0 = the ideal sgn
 boundary_velocity_m_s = 4.0
 stale_after_s = 0.5
 
@@ -151,7 +151,7 @@ def parse_consensus(
         s1_m_s2=s1,
         s2_m_s2=s2,
         leader_max_acceleration_m_s2=a_max,
-        boundary_position_m=number("boundary_position_m", 1.0, 0.0, 10.0),
+        boundary_position_m=number("boundary_position_m", 3.0, 0.0, 10.0),
         boundary_velocity_m_s=number("boundary_velocity_m_s", 4.0, 0.0, 10.0),
         stale_after_s=number("stale_after_s", 0.5, 0.05, 10.0),
         parents=parents,
