@@ -84,6 +84,7 @@ def _sitl(args: argparse.Namespace) -> int:
             json_output=args.json,
             logs_dir=args.logs,
             timeout_s=args.timeout_s,
+            faults=tuple(args.fault),
         )
     )
 
@@ -204,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for the children's logs (default: a temp folder)",
     )
     sitl.add_argument("--timeout-s", type=float, default=600.0)
+    from groundstation.fault_run import add_fault_argument
+
+    add_fault_argument(sitl)
     sitl.set_defaults(handler=_sitl)
 
     from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser

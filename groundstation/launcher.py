@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from groundstation.fault_run import FaultRun, check_faults
 from groundstation.mission import Mission, MissionError, load_mission
 from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn
 
@@ -32,6 +33,7 @@ class SitlConfig:
     json_output: bool = False
     logs_dir: Path | None = None
     timeout_s: float = 600.0
+    faults: tuple[str, ...] = ()  # fault SPECs (sim_link.faults grammar), @t= after first arm
 
 
 def _vehicle_limit_args(mission: Mission) -> list[str]:
@@ -70,12 +72,27 @@ def run_sitl(config: SitlConfig) -> int:
             "to the plant",
             file=sys.stderr,
         )
+    try:
+        specs = check_faults(config.faults, [v.id for v in mission.vehicles])
+    except ValueError as error:
+        print(f"loadlift sitl: --fault: {error}", file=sys.stderr)
+        return 2
     vehicles = len(mission.vehicles)
     logs = config.logs_dir or Path(tempfile.mkdtemp(prefix="loadlift-sitl-"))
     logs.mkdir(parents=True, exist_ok=True)
     base = free_udp_block(3 * vehicles + 1)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     children: list[Child] = []
+    named: dict[str, Child] = {}
+    fault_run: FaultRun | None = None
+    fault_args: list[str] = []
+    observer_args: list[str] = []
+    if specs:
+        fault_port = free_udp_block(1)
+        events_path = logs / "plant_events.jsonl"
+        observer = f"tcp/127.0.0.1:{free_tcp_port()}"
+        fault_args = ["--fault-port", str(fault_port), "--events", str(events_path)]
+        observer_args = ["--zenoh-connect", observer]
     summary: dict[str, Any] = {"ok": False, "mission": mission.name}
     interrupted = False
 
@@ -110,28 +127,40 @@ def run_sitl(config: SitlConfig) -> int:
                     str(base + 2 * vehicles),
                     "--gcs-port",
                     str(base + 3 * vehicles),
+                    *fault_args,
                 ],
                 logs,
             )
         )
-        for index, spec in enumerate(mission.vehicles):
-            children.append(
-                spawn(
-                    f"vehicle {spec.id}",
-                    [
-                        "-m",
-                        "vehicle",
-                        "--id",
-                        str(spec.id),
-                        "--autopilot",
-                        f"udpin://0.0.0.0:{base + index}",
-                        "--zenoh-connect",
-                        endpoint,
-                        *_vehicle_limit_args(mission),
-                    ],
-                    logs,
-                )
+        if specs:
+            fault_run = FaultRun(
+                specs, [v.id for v in mission.vehicles], fault_port, events_path, observer
             )
+
+        def start_vehicle(vehicle_id: int) -> Child:
+            index = next(i for i, v in enumerate(mission.vehicles) if v.id == vehicle_id)
+            child = spawn(
+                f"vehicle {vehicle_id}",
+                [
+                    "-m",
+                    "vehicle",
+                    "--id",
+                    str(vehicle_id),
+                    "--autopilot",
+                    f"udpin://0.0.0.0:{base + index}",
+                    "--zenoh-connect",
+                    endpoint,
+                    *observer_args,
+                    *_vehicle_limit_args(mission),
+                ],
+                logs,
+            )
+            children.insert(-1 if "groundstation" in named else len(children), child)
+            named[child.name] = child
+            return child
+
+        for spec in mission.vehicles:
+            start_vehicle(spec.id)
         station_args = [
             "-m",
             "groundstation",
@@ -149,23 +178,38 @@ def run_sitl(config: SitlConfig) -> int:
             station_args += ["--record", str(config.record_path)]
         station = spawn("groundstation", station_args, logs, to_terminal=True)
         children.append(station)
+        named["groundstation"] = station
         deadline = time.monotonic() + config.timeout_s
-        while station.popen.poll() is None:
-            for child in children[:-1]:
-                if child.popen.poll() is not None:
+        while True:
+            if fault_run is not None:
+                fault_run.poll(named, start_vehicle)
+            if station.popen.poll() is not None and (
+                fault_run is None or fault_run.finished(station)
+            ):
+                break
+            for name, child in named.items():
+                killed = fault_run is not None and name in fault_run.killed
+                if name != "groundstation" and not killed and child.popen.poll() is not None:
                     raise RuntimeError(
                         f"{child.name} exited with code {child.popen.returncode} "
                         f"during the mission:\n{child.tail()}"
                     )
             if time.monotonic() > deadline:
                 raise RuntimeError(f"mission did not finish within {config.timeout_s:.0f} s")
-            time.sleep(0.1)
+            time.sleep(0.05 if fault_run is not None else 0.1)
         assert station.popen.stdout is not None
         output = station.popen.stdout.read().strip().splitlines()
         try:
             summary = json.loads(output[-1]) if output else {}
         except json.JSONDecodeError:
             summary = {}
+        if fault_run is not None and fault_run.station_killed:
+            summary = {
+                "ok": fault_run.plant.settled([v.id for v in mission.vehicles]),
+                "mission": mission.name,
+                "note": "the ground station was killed by a fault: no mission summary; ok "
+                "means every vehicle landed and disarmed on its own",
+            }
         if not summary:
             summary = {
                 "ok": False,
@@ -187,6 +231,11 @@ def run_sitl(config: SitlConfig) -> int:
             child.stop()
         signal.signal(signal.SIGINT, previous_int)
         signal.signal(signal.SIGTERM, previous)
+        if fault_run is not None:
+            try:
+                summary.update(fault_run.report(config.record_path))
+            finally:
+                fault_run.close()
     summary["logs"] = str(logs)
     if config.json_output:
         print(json.dumps(summary))

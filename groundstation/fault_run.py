@@ -1,0 +1,436 @@
+"""``loadlift sitl --fault SPEC``: inject faults during a run and report what happened.
+
+The SPEC grammar is sim_link's (``sim_link.faults``); ``@t=`` counts from the moment the first
+vehicle arms (the plant's event log says when), so a time lands at the same point of the
+mission however long the processes took to start. Plant faults (link, motor, cog, gust) go to
+sim_link's fault port; process faults are the launcher's: ``kill:groundstation`` and
+``kill:vehicle=N`` SIGKILL the process group (a crash, no clean shutdown), ``restart:vehicle=N``
+starts that vehicle process again.
+
+What happened comes from two witnesses that no fault can silence: sim_link's event log (true
+flight modes and 20 Hz poses of the plant) and a passive Zenoh observer (no liveliness token,
+no heartbeat, so it cannot stand in for the ground station) that the vehicles also connect to
+and that records their status transitions and telemetry.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from groundstation.processes import Child
+from sim_link.faults import FaultKind, FaultSpec, parse_fault
+from vehicle.interface import Keys, MessageError, Status, Telemetry
+
+SETTLE_TIMEOUT_S = 90.0  # after the ground station is gone: wait this long for every landing
+
+
+@dataclass
+class AppliedFault:
+    spec: FaultSpec
+    applied_unix_s: float | None = None
+    result: str = "pending"
+
+
+@dataclass
+class VehicleTransition:
+    unix_s: float
+    vehicle_id: int
+    mode: str
+    failsafe: str
+    reason: str
+
+
+class Observer:
+    """A passive Zenoh peer: vehicle status transitions and telemetry sample times."""
+
+    def __init__(self, keys: Keys, listen: str) -> None:
+        config = zenoh.Config()
+        config.insert_json5("mode", '"peer"')
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("listen/endpoints", json.dumps([listen]))
+        self._lock = threading.Lock()
+        self.transitions: list[VehicleTransition] = []
+        self.telemetry_times: dict[int, list[float]] = {}
+        self._last: dict[int, tuple[str, str]] = {}
+        self._session = zenoh.open(config)
+        self._subs = [
+            self._session.declare_subscriber(keys.status(), self._on_status),
+            self._session.declare_subscriber(keys.telemetry(), self._on_telemetry),
+        ]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        if not self._session.is_closed():
+            self._session.close()
+
+    # Zenoh threads: decode, record, return.
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            status = Status.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        key = (status.mode.name, status.failsafe)
+        with self._lock:
+            if self._last.get(status.vehicle_id) != key:
+                self._last[status.vehicle_id] = key
+                self.transitions.append(
+                    VehicleTransition(time.time(), status.vehicle_id, key[0], key[1], status.reason)
+                )
+
+    def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        try:
+            telemetry = Telemetry.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            self.telemetry_times.setdefault(telemetry.vehicle_id, []).append(
+                telemetry.sample_unix_s
+            )
+
+    def snapshot(self) -> tuple[list[VehicleTransition], dict[int, list[float]]]:
+        with self._lock:
+            return list(self.transitions), {k: list(v) for k, v in self.telemetry_times.items()}
+
+
+@dataclass
+class PlantLog:
+    """sim_link's event log, read incrementally."""
+
+    path: Path
+    events: list[dict[str, Any]] = field(default_factory=list)
+    _offset: int = 0
+    _partial: str = ""
+
+    def read(self) -> None:
+        if not self.path.exists():
+            return
+        with self.path.open() as handle:
+            handle.seek(self._offset)
+            text = handle.read()
+            self._offset = handle.tell()
+        lines = (self._partial + text).split("\n")
+        self._partial = lines.pop()
+        for line in lines:
+            with contextlib.suppress(json.JSONDecodeError):
+                self.events.append(json.loads(line))
+
+    def first_arm_unix_s(self) -> float | None:
+        for event in self.events:
+            if event["event"] == "mode" and event["armed"]:
+                return float(event["unix_s"])
+        return None
+
+    def modes(self, vehicle_id: int) -> list[dict[str, Any]]:
+        return [e for e in self.events if e["event"] == "mode" and e["vehicle"] == vehicle_id]
+
+    def poses(self, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
+        rows = [e for e in self.events if e["event"] == "pose" and e["vehicle"] == vehicle_id]
+        times = np.array([e["unix_s"] for e in rows])
+        positions = np.array([e["position_ned_m"] for e in rows]).reshape(-1, 3)
+        return times, positions
+
+    def settled(self, vehicle_ids: list[int]) -> bool:
+        """Every vehicle disarmed on the ground (its latest mode event)."""
+        for vehicle_id in vehicle_ids:
+            modes = self.modes(vehicle_id)
+            if not modes or modes[-1]["armed"] or modes[-1]["landed"] != "ON_GROUND":
+                return False
+        return True
+
+    def link_stats(self) -> dict[str, Any]:
+        for event in reversed(self.events):
+            if event["event"] == "stop":
+                faults = event["stats"].get("faults", {})
+                return {str(k): v for k, v in faults.get("link", {}).items()}
+        return {}
+
+
+class FaultRun:
+    """Schedules the faults of one ``loadlift sitl`` run and reports their effects."""
+
+    def __init__(
+        self,
+        specs: list[FaultSpec],
+        vehicle_ids: list[int],
+        fault_port: int,
+        events_path: Path,
+        observer_endpoint: str,
+        keys: Keys | None = None,
+    ) -> None:
+        self.faults = [AppliedFault(spec) for spec in sorted(specs, key=lambda s: s.at_s or 0.0)]
+        self.vehicle_ids = vehicle_ids
+        self.fault_port = fault_port
+        self.plant = PlantLog(events_path)
+        self.observer = Observer(keys or Keys(), observer_endpoint)
+        self.killed: set[str] = set()
+        self.station_gone_unix_s: float | None = None
+        self.anchor_unix_s: float | None = None
+
+    def close(self) -> None:
+        self.observer.close()
+
+    @property
+    def station_killed(self) -> bool:
+        return "groundstation" in self.killed
+
+    def poll(self, children: dict[str, Child], respawn_vehicle: Callable[[int], Child]) -> None:
+        """Read the plant log; apply every fault that is due."""
+        self.plant.read()
+        if self.anchor_unix_s is None:
+            self.anchor_unix_s = self.plant.first_arm_unix_s()
+            if self.anchor_unix_s is None:
+                return
+        for fault in self.faults:
+            if fault.applied_unix_s is not None:
+                continue
+            if time.time() < self.anchor_unix_s + (fault.spec.at_s or 0.0):
+                break
+            fault.applied_unix_s = time.time()
+            fault.result = self._apply(fault.spec, children, respawn_vehicle)
+
+    def _apply(
+        self,
+        spec: FaultSpec,
+        children: dict[str, Child],
+        respawn_vehicle: Callable[[int], Child],
+    ) -> str:
+        if spec.kind.in_plant:
+            return _send_to_plant(self.fault_port, spec.without_time())
+        name = "groundstation" if spec.target == "groundstation" else f"vehicle {spec.vehicle_id}"
+        if spec.kind == FaultKind.KILL:
+            child = children.get(name)
+            if child is None or child.popen.poll() is not None:
+                return f"error: {name} is not running"
+            self.killed.add(name)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.popen.pid, signal.SIGKILL)
+            child.popen.wait()
+            return "ok"
+        if spec.kind == FaultKind.RESTART:
+            child = children.get(name)
+            if child is not None and child.popen.poll() is None:
+                return f"error: {name} is still running; kill it first"
+            children[name] = respawn_vehicle(int(spec.vehicle_id or 0))
+            self.killed.discard(name)
+            return "ok"
+        raise AssertionError(spec.kind)
+
+    def finished(self, station: Child) -> bool:
+        """The ground station has exited (or was killed): done once every vehicle is down and
+        disarmed, or after SETTLE_TIMEOUT_S. Faults still pending then are not applied."""
+        now = time.time()
+        if self.station_gone_unix_s is None:
+            self.station_gone_unix_s = now
+        self.plant.read()
+        timed_out = now - self.station_gone_unix_s > SETTLE_TIMEOUT_S
+        if self.plant.settled(self.vehicle_ids) or timed_out:
+            for fault in self.faults:
+                if fault.applied_unix_s is None:
+                    fault.result = "not applied: the run ended first"
+            return True
+        return False
+
+    def report(self, recording_path: Path | None) -> dict[str, Any]:
+        """The ``faults`` and ``data_lost`` parts of the launcher's summary."""
+        self.plant.read()
+        transitions, telemetry = self.observer.snapshot()
+        anchor = self.anchor_unix_s
+        applied = sorted(f.applied_unix_s for f in self.faults if f.applied_unix_s is not None)
+        entries = []
+        for fault in self.faults:
+            entry: dict[str, Any] = {"spec": fault.spec.text, "result": fault.result}
+            if fault.applied_unix_s is None or anchor is None:
+                entries.append(entry)
+                continue
+            start = fault.applied_unix_s
+            end = min((t for t in applied if t > start), default=math.inf)
+            entry["applied_s"] = round(start - anchor, 3)
+            if fault.spec.target == "vehicle" and fault.spec.vehicle_id is not None:
+                targets = [fault.spec.vehicle_id]
+            else:
+                targets = list(self.vehicle_ids)
+            entry["vehicles"] = {
+                str(v): self._vehicle_effects(v, start, end, transitions) for v in targets
+            }
+            entries.append(entry)
+        data_lost: dict[str, Any] = {"mavlink": self.plant.link_stats()}
+        cut = next(
+            (
+                f.applied_unix_s
+                for f in self.faults
+                if f.spec.kind == FaultKind.KILL and f.spec.target == "groundstation"
+            ),
+            None,
+        )
+        if recording_path is not None:
+            data_lost["recording"] = recording_check(recording_path, telemetry, cut)
+        return {
+            "fault_anchor": "first arm",
+            "fault_anchor_unix_s": anchor,
+            "faults": entries,
+            "data_lost": data_lost,
+        }
+
+    def _vehicle_effects(
+        self, vehicle_id: int, start: float, end: float, transitions: list[VehicleTransition]
+    ) -> dict[str, Any]:
+        """Plant and vehicle-process transitions after ``start`` (until the next fault), the
+        hold's drift and when the vehicle was down and disarmed."""
+        events: list[dict[str, Any]] = []
+        for mode in self.plant.modes(vehicle_id):
+            if start <= mode["unix_s"] < end:
+                events.append(
+                    {
+                        "source": "plant",
+                        "mode": mode["mode"],
+                        "armed": mode["armed"],
+                        "landed": mode["landed"],
+                        "failsafe": mode["failsafe"],
+                        "after_s": round(mode["unix_s"] - start, 3),
+                    }
+                )
+        for t in transitions:
+            if t.vehicle_id == vehicle_id and start <= t.unix_s < end:
+                events.append(
+                    {
+                        "source": "vehicle",
+                        "mode": t.mode,
+                        "failsafe": t.failsafe,
+                        "reason": t.reason,
+                        "after_s": round(t.unix_s - start, 3),
+                    }
+                )
+        events.sort(key=lambda e: e["after_s"])
+        result: dict[str, Any] = {"transitions": events}
+        # The hold: from the first HOLD (vehicle process or plant) to the first landing.
+        hold = next((e for e in events if e["mode"] == "HOLD"), None)
+        if hold is not None:
+            hold_t = start + hold["after_s"]
+            land = next(
+                (
+                    e
+                    for e in events
+                    if e["mode"] in ("LAND", "LANDING") and e["after_s"] >= hold["after_s"]
+                ),
+                None,
+            )
+            land_t = start + land["after_s"] if land is not None else end
+            times, positions = self.plant.poses(vehicle_id)
+            window = (times >= hold_t) & (times <= land_t)
+            result["hold_after_s"] = hold["after_s"]
+            if np.any(window):
+                hold_position = positions[np.argmax(window)]
+                drift = np.linalg.norm(positions[window] - hold_position, axis=1)
+                result["hold_drift_m"] = round(float(drift.max()), 3)
+                result["hold_duration_s"] = round(float(min(land_t, times.max()) - hold_t), 3)
+            if land is not None:
+                result["land_after_s"] = land["after_s"]
+        down = next((e for e in events if e["source"] == "plant" and not e["armed"]), None)
+        if down is not None:
+            result["disarmed_after_s"] = down["after_s"]
+        return result
+
+
+def check_faults(texts: tuple[str, ...] | list[str], vehicle_ids: list[int]) -> list[FaultSpec]:
+    """Parse every SPEC and check its vehicle against the mission; ValueError names both."""
+    specs = []
+    for text in texts:
+        spec = parse_fault(text)
+        if spec.target == "vehicle" and spec.vehicle_id not in vehicle_ids:
+            raise ValueError(
+                f"fault {text!r}: vehicle {spec.vehicle_id} is not in the mission "
+                f"(vehicles {', '.join(map(str, vehicle_ids))})"
+            )
+        specs.append(spec)
+    return specs
+
+
+def _send_to_plant(port: int, spec: str) -> str:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(2.0)
+        try:
+            sock.sendto(spec.encode(), ("127.0.0.1", port))
+            return sock.recv(4096).decode(errors="replace")
+        except OSError as error:
+            return f"error: sim_link did not answer on its fault port: {error}"
+
+
+def recording_check(
+    path: Path, telemetry: dict[int, list[float]], cut_unix_s: float | None
+) -> dict[str, Any]:
+    """Is the recording readable, and does it hold every telemetry sample the observer saw
+    between its first and last recorded sample? After the last one is the tail a kill cut off
+    (the file is written in one-second batches)."""
+    if not path.exists():
+        return {"readable": False, "error": "no recording file"}
+    from groundstation.viz.rerun_sink import read_recording
+
+    try:
+        contents = read_recording(path)
+    except Exception as error:  # a truncated or corrupt file: report it, plainly
+        return {"readable": False, "error": str(error)}
+    out: dict[str, Any] = {"readable": True, "vehicles": {}}
+    limit = cut_unix_s if cut_unix_s is not None else math.inf
+    for vehicle_id, sent in sorted(telemetry.items()):
+        component = contents.components.get(
+            (f"/world/vehicle{vehicle_id}", "Transform3D:translation")
+        )
+        recorded = (
+            np.unique(component.times_ns) / 1e9
+            if component is not None and component.times_ns is not None
+            else np.array([])
+        )
+        sent_times = np.unique(np.array(sent))
+        before = sent_times[sent_times <= limit]
+        entry: dict[str, Any] = {
+            "sent_before_cut": int(before.size),
+            "recorded": int(recorded.size),
+        }
+        if recorded.size:
+            first, last = float(recorded.min()), float(recorded.max())
+            # The ground station joins after the observer: earlier samples it never saw.
+            covered = before[(before >= first - 1e-3) & (before <= last + 1e-3)]
+            nearest = np.searchsorted(recorded, covered).clip(1, max(1, recorded.size - 1))
+            gap = np.minimum(
+                np.abs(recorded[np.minimum(nearest, recorded.size - 1)] - covered),
+                np.abs(recorded[nearest - 1] - covered),
+            )
+            entry["missing_before_last_recorded"] = int(np.sum(gap > 1e-3))
+            entry["tail_lost"] = int(np.sum(before > last + 1e-3))
+            if cut_unix_s is not None:
+                entry["tail_lost_s"] = round(cut_unix_s - last, 3)
+        else:
+            entry["missing_before_last_recorded"] = 0
+            entry["tail_lost"] = int(before.size)
+        out["vehicles"][str(vehicle_id)] = entry
+    return out
+
+
+FAULT_HELP = (
+    "inject a fault (repeatable). SPEC is KIND[:KEY=VALUE,...][@t=SECONDS], t counted from "
+    "the first arm: link:vehicle=N[,loss=PCT][,latency_ms=MS][,jitter_ms=MS][,duplicate=PCT]"
+    "[,corrupt=PCT] | motor:vehicle=N,index=I[,off=0|1] | cog:vehicle=N,x_m=X,y_m=Y,z_m=Z | "
+    "gust:vehicle=N,north_n=F,east_n=F,down_n=F[,duration_s=S] | kill:groundstation | "
+    "kill:vehicle=N | restart:vehicle=N. Example: --fault link:vehicle=1,loss=20,"
+    "latency_ms=50@t=2 --fault kill:groundstation@t=8"
+)
+
+
+def add_fault_argument(parser: Any) -> None:
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC", help=FAULT_HELP)
