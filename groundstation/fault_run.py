@@ -139,11 +139,13 @@ class PlantLog:
     def modes(self, vehicle_id: int) -> list[dict[str, Any]]:
         return [e for e in self.events if e["event"] == "mode" and e["vehicle"] == vehicle_id]
 
-    def poses(self, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
+    def poses(self, vehicle_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(times, positions NED, velocities NED) of one vehicle's 20 Hz poses."""
         rows = [e for e in self.events if e["event"] == "pose" and e["vehicle"] == vehicle_id]
         times = np.array([e["unix_s"] for e in rows])
         positions = np.array([e["position_ned_m"] for e in rows]).reshape(-1, 3)
-        return times, positions
+        velocities = np.array([e["velocity_ned_m_s"] for e in rows]).reshape(-1, 3)
+        return times, positions, velocities
 
     def settled(self, vehicle_ids: list[int]) -> bool:
         """Every vehicle disarmed on the ground (its latest mode event)."""
@@ -318,20 +320,27 @@ class FaultRun:
                 )
         events.sort(key=lambda e: e["after_s"])
         result: dict[str, Any] = {"transitions": events}
-        # The hold: from the first HOLD (vehicle process or plant) to the first landing.
+        times, positions, velocities = self.plant.poses(vehicle_id)
+        if times.size:
+            at = int(np.argmin(np.abs(times - start)))
+            result["position_at_fault_ned_m"] = [round(float(v), 3) for v in positions[at]]
+            result["speed_at_fault_m_s"] = round(float(np.linalg.norm(velocities[at])), 3)
+        # The hold: from the first HOLD (vehicle process or plant) to the first landing, which
+        # may come after a later fault (a restart, say).
         hold = next((e for e in events if e["mode"] == "HOLD"), None)
         if hold is not None:
             hold_t = start + hold["after_s"]
-            land = next(
-                (
-                    e
-                    for e in events
-                    if e["mode"] in ("LAND", "LANDING") and e["after_s"] >= hold["after_s"]
-                ),
-                None,
-            )
-            land_t = start + land["after_s"] if land is not None else end
-            times, positions = self.plant.poses(vehicle_id)
+            landings = [
+                m["unix_s"]
+                for m in self.plant.modes(vehicle_id)
+                if m["mode"] == "LAND" and m["unix_s"] >= hold_t
+            ] + [
+                t.unix_s
+                for t in transitions
+                if t.vehicle_id == vehicle_id and t.mode == "LANDING" and t.unix_s >= hold_t
+            ]
+            land_t = min(landings, default=math.inf)
+            land = {"after_s": round(land_t - start, 3)} if math.isfinite(land_t) else None
             window = (times >= hold_t) & (times <= land_t)
             result["hold_after_s"] = hold["after_s"]
             if np.any(window):

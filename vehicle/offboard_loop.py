@@ -238,7 +238,11 @@ class VehicleNode:
                 self._set_mode(VehicleMode.AUTOPILOT_LOST, "autopilot link lost; reconnecting")
             return
         if self.mode in (VehicleMode.CONNECTING, VehicleMode.AUTOPILOT_LOST):
-            # Back (or first contact): report what the autopilot does, never resume offboard.
+            # Back (or first contact): report what the autopilot does, never resume offboard;
+            # but only once its mode and landed state have arrived (a restarted process knows
+            # nothing yet, and "IDLE" would be a lie about a vehicle in the air).
+            if state.flight_mode_name == "UNKNOWN" or state.landed_state_name == "UNKNOWN":
+                return
             if state.armed and state.in_air:
                 self._set_mode(
                     VehicleMode.HOLD,
@@ -249,6 +253,15 @@ class VehicleNode:
                 self._set_mode(VehicleMode.ARMED, "autopilot link up, armed")
             else:
                 self._set_mode(VehicleMode.IDLE, "autopilot link up")
+            return
+
+        if self.mode in (VehicleMode.IDLE, VehicleMode.ARMED) and state.armed and state.in_air:
+            # The armed flag can arrive after the landed state: correct the report, still
+            # without taking control.
+            self._set_mode(
+                VehicleMode.HOLD,
+                f"autopilot in the air in {state.flight_mode_name}; send a command to continue",
+            )
             return
 
         if self.mode == VehicleMode.TAKING_OFF:
