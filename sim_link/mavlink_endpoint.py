@@ -584,6 +584,10 @@ class VehicleEndpoint:
             dyn.rotation_matrix(x[dyn.QW : dyn.QW + 4], R)
             vector[6:9] = R @ np.nan_to_num(vector[6:9]) if used_acc else vector[6:9]
             vector[0:3] = np.nan
+            if np.all(np.isnan(vector)):
+                return self._reject_setpoint(
+                    link, t_s, "MAV_FRAME_BODY_NED takes no position: nothing to control"
+                )
         sp[ctl.SP_POS : ctl.SP_POS + 9] = vector
         self._accept_setpoint(sp, t_s)
 
