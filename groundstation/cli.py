@@ -24,8 +24,17 @@ def _bench(args: argparse.Namespace) -> int:
         except (RuntimeError, ValueError) as error:
             print(f"loadlift bench link: error: {error}", file=sys.stderr)
             return 1
-    else:  # argparse restricts the choices
-        raise AssertionError(args.target)
+    else:
+        from groundstation.fault_bench import run_fault_bench
+        from groundstation.fault_cli import FAULT_BENCHES
+
+        if args.target not in FAULT_BENCHES:  # argparse restricts the choices
+            raise AssertionError(args.target)
+        try:
+            result = run_fault_bench(args)
+        except (RuntimeError, ValueError) as error:
+            print(f"loadlift bench {args.target}: error: {error}", file=sys.stderr)
+            return 1
     if args.json:
         print(json.dumps(result))
     else:
@@ -121,8 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser("bench", help="measure speed (JSON with --json)")
     bench.add_argument(
         "target",
-        choices=["plant", "link"],
-        help="plant: plant speed; link: sim_link + vehicle processes + Zenoh",
+        choices=["plant", "link", "fuzz", "soak", "link-faults"],
+        help="plant: plant speed; link: sim_link + vehicle processes + Zenoh; fuzz: "
+        "hypothesis fuzzing of decoders, validators and the MAVLink endpoint (cases, crashes, "
+        "nonfinite_setpoints_sent); soak: N vehicles' telemetry into a recording for "
+        "--soak-s (lost messages, memory); link-faults: the default mission clean and with "
+        "--loss/--latency-ms MAVLink faults (residual swing ratio)",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--steps", type=int, default=120_000, help="plant steps per timing")
@@ -132,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--rate-hz", type=float, default=50.0, help="link: setpoint and telemetry rate"
     )
+    from groundstation.fault_cli import add_fault_bench_options
+
+    add_fault_bench_options(bench)
     bench.set_defaults(handler=_bench)
 
     viewer_help = (
@@ -205,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for the children's logs (default: a temp folder)",
     )
     sitl.add_argument("--timeout-s", type=float, default=600.0)
-    from groundstation.fault_run import add_fault_argument
+    from groundstation.fault_cli import add_fault_argument
 
     add_fault_argument(sitl)
     sitl.set_defaults(handler=_sitl)

@@ -429,17 +429,3 @@ def recording_check(
             entry["tail_lost"] = int(before.size)
         out["vehicles"][str(vehicle_id)] = entry
     return out
-
-
-FAULT_HELP = (
-    "inject a fault (repeatable). SPEC is KIND[:KEY=VALUE,...][@t=SECONDS], t counted from "
-    "the first arm: link:vehicle=N[,loss=PCT][,latency_ms=MS][,jitter_ms=MS][,duplicate=PCT]"
-    "[,corrupt=PCT] | motor:vehicle=N,index=I[,off=0|1] | cog:vehicle=N,x_m=X,y_m=Y,z_m=Z | "
-    "gust:vehicle=N,north_n=F,east_n=F,down_n=F[,duration_s=S] | kill:groundstation | "
-    "kill:vehicle=N | restart:vehicle=N. Example: --fault link:vehicle=1,loss=20,"
-    "latency_ms=50@t=2 --fault kill:groundstation@t=8"
-)
-
-
-def add_fault_argument(parser: Any) -> None:
-    parser.add_argument("--fault", action="append", default=[], metavar="SPEC", help=FAULT_HELP)
