@@ -132,6 +132,7 @@ def run_sitl(config: SitlConfig) -> int:
                 logs,
             )
         )
+        named["sim_link"] = children[0]
         if specs:
             fault_run = FaultRun(
                 specs, [v.id for v in mission.vehicles], fault_port, events_path, observer
@@ -139,8 +140,12 @@ def run_sitl(config: SitlConfig) -> int:
 
         def start_vehicle(vehicle_id: int) -> Child:
             index = next(i for i, v in enumerate(mission.vehicles) if v.id == vehicle_id)
+            key = f"vehicle {vehicle_id}"
+            starts = sum(
+                1 for c in children if c.name == key or c.name.startswith(f"{key} restart ")
+            )
             child = spawn(
-                f"vehicle {vehicle_id}",
+                key if starts == 0 else f"{key} restart {starts}",  # keeps the first log
                 [
                     "-m",
                     "vehicle",
@@ -156,7 +161,7 @@ def run_sitl(config: SitlConfig) -> int:
                 logs,
             )
             children.insert(-1 if "groundstation" in named else len(children), child)
-            named[child.name] = child
+            named[key] = child
             return child
 
         for spec in mission.vehicles:
