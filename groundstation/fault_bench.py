@@ -325,7 +325,10 @@ def bench_soak(
     )
     memory: dict[str, dict[str, float | None]] = {}
     try:
-        processes.append(spawn("sim_link", ["-m", "sim_link", *_sim_ports(base, vehicles)], logs))
+        # No load: its message comes at motion-capture rate (50 Hz) and a vehicle publishes a
+        # sample only when position and load of the same instant are in, which caps it there.
+        sim_args = ["-m", "sim_link", *_sim_ports(base, vehicles), "--load", "none"]
+        processes.append(spawn("sim_link", sim_args, logs))
         for i in ids:
             processes.append(
                 spawn(
