@@ -148,6 +148,10 @@ def parse_fault(text: str) -> FaultSpec:
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep:
+            if kind == FaultKind.KILL:
+                raise FaultError(
+                    f"fault {text!r}: kill takes groundstation or vehicle=N, got {item!r}"
+                )
             raise FaultError(f"fault {text!r}: expected KEY=VALUE, got {item!r}")
         if key not in allowed:
             keys = ", ".join(sorted(allowed))
