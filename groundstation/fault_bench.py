@@ -25,6 +25,7 @@ import sys
 import tempfile
 import threading
 import time
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -303,17 +304,19 @@ def bench_soak(
     recording = logs / "soak.rrd"
     ids = list(range(1, vehicles + 1))
     measuring = threading.Event()
-    received: dict[int, list[tuple[int, float]]] = {i: [] for i in ids}
+    # Compact arrays: the bench's own bookkeeping must not be what grows the memory.
+    seqs_seen: dict[int, array[int]] = {i: array("Q") for i in ids}
+    times_seen: dict[int, array[float]] = {i: array("d") for i in ids}
     lock = threading.Lock()
     sink = RerunSink(recording_path=recording, viewer=ViewerMode.NONE, vehicle_ids=ids)
 
     def on_telemetry(record: TelemetryRecord) -> None:
         if measuring.is_set():
             telemetry = record.telemetry
-            with lock:
-                received.setdefault(telemetry.vehicle_id, []).append(
-                    (telemetry.seq, telemetry.sample_unix_s)
-                )
+            if telemetry.vehicle_id in seqs_seen:
+                with lock:
+                    seqs_seen[telemetry.vehicle_id].append(telemetry.seq)
+                    times_seen[telemetry.vehicle_id].append(telemetry.sample_unix_s)
             sink.log_telemetry(record)
 
     processes: list[Child] = []
@@ -363,7 +366,10 @@ def bench_soak(
                     raise RuntimeError(f"{', '.join(dead)} exited during the soak")
         measuring.clear()
         for name, pid in pids.items():
-            memory[name]["end_mb"] = _rss_mb(pid)
+            memory[name]["end_mb"] = end = _rss_mb(pid)
+            start = memory[name]["start_mb"]
+            if start is not None and end is not None:
+                memory[name]["growth_mb"] = round(end - start, 1)
     finally:
         link.close()
         sink.close()
@@ -373,10 +379,9 @@ def bench_soak(
     per_vehicle = {}
     for i in ids:
         with lock:
-            samples = list(received[i])
-        seqs = np.array(sorted({s for s, _ in samples}))
+            seqs = np.unique(np.frombuffer(seqs_seen[i], dtype=np.uint64).astype(np.int64))
+            sent_times = np.unique(np.round(np.frombuffer(times_seen[i]), 4))
         published = int(seqs.max() - seqs.min() + 1) if seqs.size else 0
-        sent_times = np.unique(np.round([t for _, t in samples], 4))
         component = contents.components.get((f"/world/vehicle{i}", "Transform3D:translation"))
         recorded = (
             np.unique(np.round(component.times_ns / 1e9, 4))
