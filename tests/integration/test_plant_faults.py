@@ -126,10 +126,14 @@ def test_inject_failure_motor_off_as_px4(sim, gcs, mav) -> None:
     ack = gcs.command_long(mavlink.MAV_CMD_INJECT_FAILURE, motor_off)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
     gcs.wait_statustext("Failure injected: motor 1 off", since=t)
-    # A quadrotor cannot hold attitude on three motors: it tumbles and falls.
-    fall = gcs.wait("LOCAL_POSITION_NED", lambda m: m.vz > 1.0, timeout_s=3.0, since=t)
-    assert fall.t - t < 2.0
+    # A quadrotor cannot hold attitude on three motors: it tumbles and falls (in-process the
+    # plant tilts past 0.5 rad 0.18 s after the failure and falls at 1 m/s 0.2 s after it).
+    # Timed on the plant's own clock (time_boot_ms), which a busy machine cannot stretch: the
+    # first position sent after the ACK is no earlier than the failure.
+    after = gcs.wait("LOCAL_POSITION_NED", timeout_s=3.0, since=t).msg.time_boot_ms
+    fall = gcs.wait("LOCAL_POSITION_NED", lambda m: m.vz > 1.0, timeout_s=10.0, since=t)
+    assert (fall.msg.time_boot_ms - after) / 1000.0 < 0.6
     tilted = gcs.wait(
-        "ATTITUDE", lambda m: max(abs(m.roll), abs(m.pitch)) > 0.5, timeout_s=3.0, since=t
+        "ATTITUDE", lambda m: max(abs(m.roll), abs(m.pitch)) > 0.5, timeout_s=10.0, since=t
     )
-    assert tilted.t - t < 2.0
+    assert (tilted.msg.time_boot_ms - after) / 1000.0 < 0.6
