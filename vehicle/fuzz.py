@@ -106,8 +106,16 @@ JSON_VALUES = st.recursive(
     max_leaves=25,
 )
 _VALID_ID = st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True)
-IDS = st.integers(0, 9).flatmap(
-    lambda pick: st.text(max_size=70) if pick == 0 else _VALID_ID  # mostly well-formed ids
+
+
+def one_in(n: int) -> st.SearchStrategy[bool]:
+    """True about once in ``n`` draws (hypothesis biases small integers towards 0, so
+    ``integers(0, n - 1) == 0`` would come up far more often)."""
+    return st.sampled_from([False] * (n - 1) + [True])
+
+
+IDS = one_in(10).flatmap(
+    lambda odd: st.text(max_size=70) if odd else _VALID_ID  # mostly well-formed ids
 )
 
 
@@ -133,10 +141,10 @@ def _bulk(draw: st.DrawFn, shape: tuple[int, ...], scale: float) -> list[Any]:
 
 @st.composite
 def sampled_trajectory_json(draw: st.DrawFn) -> dict[str, Any]:
-    n = draw(st.integers(min_value=0, max_value=60))
+    n = draw(st.sampled_from([0, 1])) if draw(one_in(10)) else draw(st.integers(2, 60))
     step = draw(st.sampled_from([0.02, 0.1, 0.25]))
     t = (np.arange(n) * step).tolist()
-    if n > 2 and draw(st.integers(0, 4)) == 0:  # not strictly increasing, or not from 0
+    if n > 2 and draw(one_in(5)):  # not strictly increasing, or not from 0
         t[draw(st.integers(0, n - 1))] = draw(ADVERSARIAL_FLOATS)
     scale = draw(st.sampled_from([0.0, 0.01, 0.1, 1.0, 1.0, 1.0, 5.0, 50.0, 1e6, 1e300]))
     body: dict[str, Any] = {"kind": "sampled", "id": draw(IDS), "t_s": t}
@@ -149,19 +157,21 @@ def sampled_trajectory_json(draw: st.DrawFn) -> dict[str, Any]:
             body[name] = _bulk(draw, (n, 3), scale)
     if draw(st.booleans()):
         body["yaw_rad"] = _bulk(draw, (n,), scale)
-    if draw(st.integers(0, 9)) == 0:  # a wrong shape or type somewhere
+    if draw(one_in(10)):  # a wrong shape or type somewhere
         body[draw(st.sampled_from(sorted(body)))] = draw(JSON_VALUES)
     return body
 
 
 @st.composite
 def polynomial_trajectory_json(draw: st.DrawFn) -> dict[str, Any]:
-    segments = draw(st.integers(min_value=0, max_value=6))
+    segments = draw(st.sampled_from([1, 2, 3, 4, 5, 6, 0]))  # not biased towards none
     steps = draw(
-        st.lists(st.floats(min_value=-0.5, max_value=4.0), min_size=segments, max_size=segments)
+        st.lists(st.floats(min_value=0.05, max_value=4.0), min_size=segments, max_size=segments)
     )
+    if segments and draw(one_in(8)):  # a break that does not increase
+        steps[draw(st.integers(0, segments - 1))] = draw(st.floats(-0.5, 0.0))
     breaks = [0.0, *np.cumsum(steps).tolist()]
-    axes = draw(st.sampled_from([3, 4, 3, 4, 2, 5]))
+    axes = draw(st.sampled_from([2, 5])) if draw(one_in(8)) else draw(st.sampled_from([3, 4]))
     degree = draw(st.integers(min_value=0, max_value=17))
     scale = draw(st.sampled_from([0.0, 0.1, 1.0, 10.0, 1e8, 1e300]))
     coefficients = _bulk(draw, (segments, axes, degree + 1), scale)
@@ -174,7 +184,7 @@ def polynomial_trajectory_json(draw: st.DrawFn) -> dict[str, Any]:
         "breaks_s": breaks,
         "coefficients": coefficients,
     }
-    if draw(st.integers(0, 9)) == 0:
+    if draw(one_in(10)):
         body[draw(st.sampled_from(sorted(body)))] = draw(JSON_VALUES)
     return body
 
@@ -190,13 +200,13 @@ def command_body(draw: st.DrawFn) -> dict[str, Any]:
     body: dict[str, Any] = {"kind": kind}
     if draw(st.booleans()):
         body["altitude_m"] = draw(NUMBERS | JSON_SCALARS)
-    if kind == "load_trajectory" or draw(st.integers(0, 5)) == 0:
+    if kind == "load_trajectory" or draw(one_in(6)):
         body["trajectory"] = draw(TRAJECTORY_JSON | JSON_VALUES)
     if draw(st.booleans()):
         body["trajectory_id"] = draw(IDS | JSON_SCALARS)
     if draw(st.booleans()):
         body["start_unix_s"] = draw(NUMBERS | JSON_SCALARS)
-    if draw(st.integers(0, 5)) == 0:
+    if draw(one_in(6)):
         body[draw(st.text(max_size=8))] = draw(JSON_VALUES)
     return body
 

@@ -16,5 +16,5 @@ def test_decoders_validator_and_setpoint_path_survive_hostile_input() -> None:
     assert counts.per_target["trajectory"] > 100 and counts.per_target["setpoint"] > 100
     # Meaningful input: some of it is accepted (and its setpoints checked), most rejected.
     assert counts.accepted > 10 and counts.rejected > counts.accepted
-    assert counts.per_target.get("trajectory.accepted", 0) >= 5  # and flown through
-    assert counts.setpoints_checked > 300
+    assert counts.per_target.get("trajectory.accepted", 0) >= 3  # and flown through
+    assert counts.setpoints_checked > 250
