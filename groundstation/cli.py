@@ -24,8 +24,17 @@ def _bench(args: argparse.Namespace) -> int:
         except (RuntimeError, ValueError) as error:
             print(f"loadlift bench link: error: {error}", file=sys.stderr)
             return 1
-    else:  # argparse restricts the choices
-        raise AssertionError(args.target)
+    else:
+        from groundstation.fault_bench import run_fault_bench
+        from groundstation.fault_cli import FAULT_BENCHES
+
+        if args.target not in FAULT_BENCHES:  # argparse restricts the choices
+            raise AssertionError(args.target)
+        try:
+            result = run_fault_bench(args)
+        except (RuntimeError, ValueError) as error:
+            print(f"loadlift bench {args.target}: error: {error}", file=sys.stderr)
+            return 1
     if args.json:
         print(json.dumps(result))
     else:
@@ -87,6 +96,7 @@ def _sitl(args: argparse.Namespace) -> int:
             trajectory_file=args.trajectory,
             zenoh_tls=args.zenoh_tls,
             mavlink_signing=args.mavlink_signing,
+            faults=tuple(args.fault),
         )
     )
 
@@ -123,8 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser("bench", help="measure speed (JSON with --json)")
     bench.add_argument(
         "target",
-        choices=["plant", "link"],
-        help="plant: plant speed; link: sim_link + vehicle processes + Zenoh",
+        choices=["plant", "link", "fuzz", "soak", "link-faults"],
+        help="plant: plant speed; link: sim_link + vehicle processes + Zenoh; fuzz: "
+        "hypothesis fuzzing of decoders, validators and the MAVLink endpoint (cases, crashes, "
+        "nonfinite_setpoints_sent); soak: N vehicles' telemetry into a recording for "
+        "--soak-s (lost messages, memory); link-faults: the default mission clean and with "
+        "--loss/--latency-ms MAVLink faults (residual swing ratio)",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--steps", type=int, default=120_000, help="plant steps per timing")
@@ -139,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="link: Zenoh mutual TLS + access control and MAVLink signing (docs/security.md)",
     )
+    from groundstation.fault_cli import add_fault_bench_options
+
+    add_fault_bench_options(bench)
     bench.set_defaults(handler=_bench)
 
     viewer_help = (
@@ -236,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a fresh MAVLink 2 signing key shared by sim_link and the vehicle processes",
     )
+    from groundstation.fault_cli import add_fault_argument
+
+    add_fault_argument(sitl)
     sitl.set_defaults(handler=_sitl)
 
     from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser
