@@ -46,6 +46,25 @@ class Progress:
         return f"{self.phase:<28s} {self.vehicles:<40s} t={elapsed:6.1f} s"
 
 
+class ProgressRefresher:
+    """Keeps ``progress.vehicles`` current from the fleet's modes (5 Hz) until ``stop``."""
+
+    def __init__(self, progress: Progress, fleet: Fleet) -> None:
+        self._stop = threading.Event()
+        self._progress = progress
+        self._fleet = fleet
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.2):
+            self._progress.vehicles = self._fleet.describe()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+
 def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajectory:
     """The vehicle's trajectory from its hover point with the mission's method; it ends at the
     last waypoint (the hold is flown as a hover after it)."""
@@ -197,14 +216,7 @@ def run_mission(
     progress = progress or Progress()
     ids = [v.id for v in mission.vehicles]
     fleet = Fleet(link, ids)
-    stop_refresh = threading.Event()
-
-    def refresh() -> None:
-        while not stop_refresh.wait(0.2):
-            progress.vehicles = fleet.describe()
-
-    refresher = threading.Thread(target=refresh, daemon=True)
-    refresher.start()
+    refresher = ProgressRefresher(progress, fleet)
     first = time.time()
     start = math.nan
     move_end = math.nan
@@ -292,8 +304,7 @@ def run_mission(
             fleet.land(timeout_s=30.0)
         raise
     finally:
-        stop_refresh.set()
-        refresher.join(timeout=1.0)
+        refresher.stop()
     if mission.obstacles:
         _add_collisions(mission, link, summary)
     progress.phase = "done" if summary["ok"] else "failed"

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -29,6 +28,7 @@ from groundstation.planning.dispatch import shifted
 from groundstation.planning.evaluate import RESIDUAL_WINDOW_S
 from groundstation.runner import (
     Progress,
+    ProgressRefresher,
     plan,
     shared_payload_plant,
     summarize,
@@ -175,14 +175,7 @@ def run_consensus_mission(
     progress = progress or Progress()
     ids = [v.id for v in mission.vehicles]
     fleet = Fleet(link, ids)
-    stop_refresh = threading.Event()
-
-    def refresh() -> None:
-        while not stop_refresh.wait(0.2):
-            progress.vehicles = fleet.describe()
-
-    refresher = threading.Thread(target=refresh, daemon=True)
-    refresher.start()
+    refresher = ProgressRefresher(progress, fleet)
     virtual: VirtualLeader | None = None
     first = time.time()
     start = math.nan
@@ -330,8 +323,7 @@ def run_consensus_mission(
     finally:
         if virtual is not None:
             virtual.stop()
-        stop_refresh.set()
-        refresher.join(timeout=1.0)
+        refresher.stop()
     progress.phase = "done" if summary["ok"] else "failed"
     return summary
 
