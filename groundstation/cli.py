@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -57,6 +59,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         print(f"groundstation: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.discovery_timeout_s) and args.discovery_timeout_s > 0.0):
+        print(
+            f"groundstation: --discovery-timeout-s must be > 0, got {args.discovery_timeout_s}",
+            file=sys.stderr,
+        )
+        return 2
     zenoh = GroundZenohSettings(
         config_file=args.zenoh_config,
         listen=tuple(args.zenoh_listen) if args.zenoh_listen else ("tcp/127.0.0.1:7447",),
@@ -104,8 +112,15 @@ def _sitl(args: argparse.Namespace) -> int:
 def _missions(args: argparse.Namespace) -> int:
     from groundstation.mission import resolve_mission_path, shipped_missions
 
-    for name in shipped_missions():
-        print(f"{name:12s} {resolve_mission_path(name)}")
+    names = shipped_missions()
+    width = max(len(n) for n in names)
+    for name in names:
+        path = resolve_mission_path(name)
+        try:
+            description = str(tomllib.loads(path.read_text()).get("description", ""))
+        except (OSError, tomllib.TOMLDecodeError):
+            description = ""
+        print(f"{name:{width}s}  {description}\n{'':{width}s}  {path}")
     return 0
 
 
@@ -216,9 +231,16 @@ def build_parser() -> argparse.ArgumentParser:
             "child dies."
         ),
     )
-    sitl.add_argument("--vehicles", type=int, default=None, help="number of vehicles")
+    sitl.add_argument(
+        "--vehicles",
+        type=int,
+        default=None,
+        help="number of vehicles (default: the mission's vehicle list)",
+    )
     sitl.add_argument("--mission", default="default", help="mission file or shipped mission name")
-    sitl.add_argument("--record", type=Path, default=None, metavar="PATH.rrd")
+    sitl.add_argument(
+        "--record", type=Path, default=None, metavar="PATH.rrd", help="write a Rerun recording"
+    )
     sitl.add_argument(
         "--viewer", choices=["spawn", "serve", "none"], default="none", help=viewer_help
     )
@@ -242,7 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="folder for the children's logs (default: a temp folder)",
     )
-    sitl.add_argument("--timeout-s", type=float, default=600.0)
+    sitl.add_argument(
+        "--timeout-s", type=float, default=600.0, help="give up on the mission after this long"
+    )
     sitl.add_argument(
         "--zenoh-tls",
         action="store_true",
@@ -271,7 +295,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_certs_parser(commands)
 
-    missions = commands.add_parser("missions", help="list the shipped missions")
+    missions = commands.add_parser(
+        "missions",
+        help="list the shipped missions",
+        description="List the shipped missions with their descriptions and files.",
+    )
     missions.set_defaults(handler=_missions)
 
     sim = commands.add_parser(
@@ -282,13 +310,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _worth_saying(default: object) -> bool:
+    # Identity for the flags: 0.0 == False, and a zero default is worth saying.
+    return not (default is None or default is False or default is argparse.SUPPRESS) and (
+        default != [] and default != ()
+    )
+
+
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Appends "(default: ...)" to an option's help unless the help already speaks of its
+    default, the option is required, or it has no default worth saying (None, a flag)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text.lower()
+            or action.required
+            or not _worth_saying(default)
+            or isinstance(action, argparse._StoreConstAction | argparse._HelpAction)
+        ):
+            return text
+        return f"{text} (default: %(default)s)".strip()
+
+
 def _show_defaults(parser: argparse.ArgumentParser) -> None:
-    """Every (sub)command's --help lists the defaults."""
-    parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    """Every (sub)command's --help lists the defaults, also of options without a help text."""
+    parser.formatter_class = _DefaultsFormatter
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for child in action.choices.values():
                 _show_defaults(child)
+        elif not action.help and _worth_saying(action.default):
+            action.help = "(default: %(default)s)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -113,6 +113,9 @@ def run_sitl(config: SitlConfig) -> int:
     if not (math.isfinite(config.speed) and 0.05 <= config.speed <= 50.0):
         print(f"loadlift sitl: --speed must be in [0.05, 50], got {config.speed}", file=sys.stderr)
         return 2
+    if not (math.isfinite(config.timeout_s) and config.timeout_s > 0.0):
+        print(f"loadlift sitl: --timeout-s must be > 0, got {config.timeout_s}", file=sys.stderr)
+        return 2
     if config.speed != 1.0:
         print(
             "loadlift sitl: note: --speed scales the plant only; the vehicle and ground "
@@ -225,7 +228,8 @@ def run_sitl(config: SitlConfig) -> int:
             "-m",
             "groundstation",
             "run",
-            mission.source,
+            # Children run in the repository root: hand them absolute paths.
+            str(Path(mission.source).resolve()),
             *(secured.groundstation or ["--zenoh-listen", endpoint]),
             "--json",
             "--viewer",
@@ -236,7 +240,7 @@ def run_sitl(config: SitlConfig) -> int:
         if mission.trajectory.file is not None:
             station_args += ["--trajectory", mission.trajectory.file]
         if config.record_path is not None:
-            station_args += ["--record", str(config.record_path)]
+            station_args += ["--record", str(config.record_path.resolve())]
         station = spawn("groundstation", station_args, logs, to_terminal=True)
         children.append(station)
         named["groundstation"] = station
@@ -244,10 +248,8 @@ def run_sitl(config: SitlConfig) -> int:
         while True:
             if fault_run is not None:
                 fault_run.poll(named, start_vehicle)
-            if station.popen.poll() is not None and (
-                fault_run is None or fault_run.finished(station)
-            ):
-                break
+            # A dead child first: the ground station may notice it (and exit) in the same
+            # instant, and then the child's death is the cause worth reporting.
             for name, child in named.items():
                 killed = fault_run is not None and name in fault_run.killed
                 if name != "groundstation" and not killed and child.popen.poll() is not None:
@@ -255,6 +257,10 @@ def run_sitl(config: SitlConfig) -> int:
                         f"{child.name} exited with code {child.popen.returncode} "
                         f"during the mission:\n{child.tail()}"
                     )
+            if station.popen.poll() is not None and (
+                fault_run is None or fault_run.finished(station)
+            ):
+                break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"mission did not finish within {config.timeout_s:.0f} s")
             time.sleep(0.05 if fault_run is not None else 0.1)
@@ -306,6 +312,22 @@ def run_sitl(config: SitlConfig) -> int:
             print(f"  error: {summary['error']}")
         for vehicle in summary.get("vehicles", []):
             print("  " + "  ".join(f"{k}={v}" for k, v in vehicle.items()))
+        if "note" in summary:
+            print(f"  note: {summary['note']}")
+        for fault in summary.get("faults", []):
+            where = f" at {fault['applied_s']} s" if "applied_s" in fault else ""
+            print(f"  fault {fault['spec']}{where}: {fault.get('result', '')}")
+            for vehicle_id, effects in fault.get("vehicles", {}).items():
+                labels = (
+                    ("hold_after_s", "hold after {} s"),
+                    ("hold_drift_m", "drift {} m"),
+                    ("land_after_s", "landing after {} s"),
+                    ("disarmed_after_s", "disarmed after {} s"),
+                )
+                steps = ", ".join(
+                    text.format(effects[key]) for key, text in labels if key in effects
+                )
+                print(f"    vehicle {vehicle_id}: {steps or 'no failsafe transition'}")
         if "recording" in summary:
             print(f"  recording: {summary['recording']}  (view: rerun {summary['recording']})")
         print(f"  logs: {logs}")

@@ -40,7 +40,12 @@ def add_plan_parser(subparsers: Any) -> None:
             "after the move ends."
         ),
     )
-    swing.add_argument("--method", choices=METHODS, required=True)
+    swing.add_argument(
+        "--method",
+        choices=METHODS,
+        required=True,
+        help="cubic (the baseline), zv/zvd input shaping, dp (see --dp-model), nelder-mead",
+    )
     swing.add_argument("--distance-m", type=float, default=2.0)
     swing.add_argument("--duration-s", type=float, default=4.0)
     swing.add_argument(
@@ -69,7 +74,13 @@ def add_plan_parser(subparsers: Any) -> None:
     swing.add_argument(
         "--vehicles", type=int, default=4, help="shared payload: vehicles carrying it (2-4)"
     )
-    swing.add_argument("--plot", type=Path, default=None, metavar="PATH.png")
+    swing.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        metavar="PATH.png",
+        help="draw cubic vs planned position and load angles",
+    )
     swing.add_argument(
         "--save-logs",
         type=Path,
