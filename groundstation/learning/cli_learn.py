@@ -183,13 +183,13 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
     }
     if args.save_policy is not None:
         try:
-            _save_policy(args.save_policy, agent, args.reference)
+            policy_files = _save_policy(args.save_policy, agent, args.reference)
         except OSError as failure:
             print(
                 f"loadlift learn lspi: cannot write {args.save_policy}: {failure}", file=sys.stderr
             )
             return 1
-        summary["policy"] = str(args.save_policy)
+        summary["policy"] = policy_files
     if args.save_trajectory is not None:
         seconds = args.trajectory_s if args.trajectory_s is not None else reference.period_s
         if not (math.isfinite(seconds) and 1.0 <= seconds <= 600.0):
@@ -280,13 +280,17 @@ def _limits_error(trajectory: Any) -> str | None:
     return None
 
 
-def _save_policy(path: Path, agent: Any, reference: str) -> None:
+def _save_policy(path: Path, agent: Any, reference: str) -> list[str]:
+    """One file per axis learner (PATH.north.npz, PATH.east.npz); returns their paths."""
     from groundstation.learning.agent import AXES
 
     path.parent.mkdir(parents=True, exist_ok=True)
+    written = []
     for axis, learner in zip(AXES, agent.learners, strict=True):
         target = path.with_name(f"{path.stem}.{axis}{path.suffix or '.npz'}")
         learner.save(target, metadata={"axis": axis, "reference": reference})
+        written.append(str(target))
+    return written
 
 
 def run_learn_nelder_mead(args: argparse.Namespace) -> int:
