@@ -25,7 +25,7 @@ from groundstation.mission import Mission
 from groundstation.planning.dispatch import plan_trajectory, shifted
 from groundstation.planning.swing import SwingFreeProblem
 from sim_link.physics.params import hummingbird
-from vehicle.interface import Trajectory, VehicleMode
+from vehicle.interface import Limits, Trajectory, VehicleMode
 
 if TYPE_CHECKING:
     from groundstation.planning.payload_plant import SharedPayloadPlant
@@ -44,6 +44,28 @@ class Progress:
     def line(self) -> str:
         elapsed = time.monotonic() - self.started_monotonic_s
         return f"{self.phase:<28s} {self.vehicles:<40s} t={elapsed:6.1f} s"
+
+
+def check_limits(trajectory: Trajectory, limits: Limits, vehicle_id: int) -> None:
+    """Refuse, before anything flies, a planned trajectory whose speed or acceleration breaks
+    the mission's ``[limits]`` (the vehicle would refuse it only after take-off); FleetError
+    names the limit, the value and when."""
+    from groundstation.planning.evaluate import sample_trajectory
+
+    t = np.linspace(0.0, trajectory.duration_s, max(2, math.ceil(trajectory.duration_s * 100) + 1))
+    _, velocity, acceleration = sample_trajectory(trajectory, t)
+    for name, values, limit in (
+        ("max_speed_m_s", velocity, limits.max_speed_m_s),
+        ("max_acceleration_m_s2", acceleration, limits.max_acceleration_m_s2),
+    ):
+        norms = np.linalg.norm(values, axis=1)
+        k = int(np.argmax(norms))
+        if norms[k] > limit * (1.0 + 1e-6):
+            raise FleetError(
+                f"vehicle {vehicle_id}: the planned trajectory reaches {norms[k]:.2f} at "
+                f"t={t[k]:.2f} s, over limits.{name} {limit:g}; slow the mission down "
+                "(trajectory.segment_duration_s) or raise the limit"
+            )
 
 
 class ProgressRefresher:
@@ -239,6 +261,7 @@ def run_mission(
             predicted[i] = np.array(record.telemetry.position_ned_m)
             predicted[i][2] -= mission.trajectory.altitude_m
             trajectories[i] = plan(mission, predicted[i], i)
+            check_limits(trajectories[i], mission.limits, i)
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
         progress.phase = "waiting for the loads to settle"

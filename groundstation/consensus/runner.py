@@ -29,6 +29,7 @@ from groundstation.planning.evaluate import RESIDUAL_WINDOW_S
 from groundstation.runner import (
     Progress,
     ProgressRefresher,
+    check_limits,
     plan,
     shared_payload_plant,
     summarize,
@@ -202,6 +203,7 @@ def run_consensus_mission(
         predicted = leader_hover()
         predicted[2] -= mission.trajectory.altitude_m
         trajectory = plan(mission, predicted, spec.leader_id)
+        check_limits(trajectory, mission.limits, spec.leader_id)
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
         shared = mission.plant.load == "shared"
