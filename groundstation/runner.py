@@ -48,24 +48,15 @@ class Progress:
 
 def check_limits(trajectory: Trajectory, limits: Limits, vehicle_id: int) -> None:
     """Refuse, before anything flies, a planned trajectory whose speed or acceleration breaks
-    the mission's ``[limits]`` (the vehicle would refuse it only after take-off); FleetError
-    names the limit, the value and when."""
-    from groundstation.planning.evaluate import sample_trajectory
+    the mission's ``[limits]`` (the vehicle would refuse it only after take-off)."""
+    from groundstation.planning.evaluate import limits_violation
 
-    t = np.linspace(0.0, trajectory.duration_s, max(2, math.ceil(trajectory.duration_s * 100) + 1))
-    _, velocity, acceleration = sample_trajectory(trajectory, t)
-    for name, values, limit in (
-        ("max_speed_m_s", velocity, limits.max_speed_m_s),
-        ("max_acceleration_m_s2", acceleration, limits.max_acceleration_m_s2),
-    ):
-        norms = np.linalg.norm(values, axis=1)
-        k = int(np.argmax(norms))
-        if norms[k] > limit * (1.0 + 1e-6):
-            raise FleetError(
-                f"vehicle {vehicle_id}: the planned trajectory reaches {norms[k]:.2f} at "
-                f"t={t[k]:.2f} s, over limits.{name} {limit:g}; slow the mission down "
-                "(trajectory.segment_duration_s) or raise the limit"
-            )
+    violation = limits_violation(trajectory, limits)
+    if violation is not None:
+        raise FleetError(
+            f"vehicle {vehicle_id}: the planned trajectory's {violation} ([limits]); slow the "
+            "mission down (trajectory.segment_duration_s) or raise the limit"
+        )
 
 
 class ProgressRefresher:
@@ -202,12 +193,12 @@ def summarize(
     counters = status.counters if status else {}
     return {
         "id": vehicle_id,
-        "residual_swing_deg": _round(math.degrees(swing), 3),
-        "tracking_rms_m": _round(math.sqrt(float(np.mean(np.square(tracking)))), 4)
+        "residual_swing_deg": rounded(math.degrees(swing), 3),
+        "tracking_rms_m": rounded(math.sqrt(float(np.mean(np.square(tracking)))), 4)
         if tracking
         else None,
-        "tracking_max_m": _round(max(tracking), 4) if tracking else None,
-        "duration_s": _round(landed_unix_s - first_unix_s, 2),
+        "tracking_max_m": rounded(max(tracking), 4) if tracking else None,
+        "duration_s": rounded(landed_unix_s - first_unix_s, 2),
         "failsafe_events": int(counters.get("failsafe_events", 0)),
         "rejected_inputs": int(counters.get("rejected_inputs", 0)),
         "clamped_setpoints": int(counters.get("clamped_setpoints", 0)),
@@ -215,7 +206,8 @@ def summarize(
     }
 
 
-def _round(value: float, digits: int) -> float | None:
+def rounded(value: float, digits: int) -> float | None:
+    """``value`` rounded, None for NaN or infinity (JSON has no such numbers)."""
     return round(value, digits) if math.isfinite(value) else None
 
 

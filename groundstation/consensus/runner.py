@@ -31,6 +31,7 @@ from groundstation.runner import (
     ProgressRefresher,
     check_limits,
     plan,
+    rounded,
     shared_payload_plant,
     summarize,
     wait_loads_settled,
@@ -155,10 +156,6 @@ def _track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
     t = np.array([r.telemetry.sample_unix_s for r in records])
     p = np.array([r.telemetry.position_ned_m for r in records]).reshape(-1, 3)
     return t, p
-
-
-def _round(value: float, digits: int) -> float | None:
-    return round(value, digits) if math.isfinite(value) else None
 
 
 def run_consensus_mission(
@@ -396,9 +393,9 @@ def _payload_summary(
     cubic_residual = evaluate_log(plant.evaluate([cubic], RESIDUAL_WINDOW_S)[0]).residual_swing_deg
     ratio = residual / cubic_residual if cubic_residual > 0 else math.nan
     return {
-        "payload_residual_swing_deg": _round(residual, 3),
-        "payload_cubic_residual_swing_deg": _round(cubic_residual, 3),
-        "payload_residual_vs_cubic": _round(ratio, 3),
+        "payload_residual_swing_deg": rounded(residual, 3),
+        "payload_cubic_residual_swing_deg": rounded(cubic_residual, 3),
+        "payload_residual_vs_cubic": rounded(ratio, 3),
     }
 
 
@@ -438,9 +435,9 @@ def _consensus_summary(
             )
             late = errors[times >= start + SYNC_SETTLE_S]
             row["sync_error_rms_m"] = (
-                _round(float(np.sqrt(np.mean(errors**2))), 4) if len(errors) else None
+                rounded(float(np.sqrt(np.mean(errors**2))), 4) if len(errors) else None
             )
-            row["sync_error_max_after_3s_m"] = _round(float(late.max()), 4) if len(late) else None
+            row["sync_error_max_after_3s_m"] = rounded(float(late.max()), 4) if len(late) else None
             status = link.status(i)
             row["consensus"] = status.consensus if status else ""
         vehicles.append(row)
@@ -448,7 +445,7 @@ def _consensus_summary(
         if row["role"] == "follower":
             swing = row["residual_swing_deg"]
             row["residual_swing_vs_leader"] = (
-                _round(swing / leader_swing, 3)
+                rounded(swing / leader_swing, 3)
                 if swing is not None and math.isfinite(leader_swing) and leader_swing > 0
                 else None
             )
@@ -470,8 +467,8 @@ def _consensus_summary(
         "targets": targets,
         "leader": "virtual" if virtual is not None else spec.leader_id,
         "vehicles": vehicles,
-        "min_separation_m": _round(separation, 3),
+        "min_separation_m": rounded(separation, 3),
         "min_separation_pair": list(pair) if pair else None,
-        "min_separation_at_s": _round(when - start, 2) if pair else None,
-        "sync_error_max_after_3s_m": _round(worst_sync, 4),
+        "min_separation_at_s": rounded(when - start, 2) if pair else None,
+        "sync_error_max_after_3s_m": rounded(worst_sync, 4),
     }

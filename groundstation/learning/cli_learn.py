@@ -252,32 +252,11 @@ def resimulated_deviation_m(trajectory: Any) -> float:
 
 
 def _limits_error(trajectory: Any) -> str | None:
-    """Why a vehicle with the default limits would refuse the trajectory (None: it would not):
-    its speed and acceleration on a 100 Hz grid, against ``vehicle.interface.Limits()`` (the
-    vehicle's own check, which also counts the accelerations its interpolation implies,
-    stays the authority)."""
-    import numpy as np
-
+    """Why a vehicle with the default limits would refuse the trajectory (None: it would not)."""
+    from groundstation.planning.evaluate import limits_violation
     from vehicle.interface import Limits
 
-    limits = Limits()
-    times = np.arange(0.0, trajectory.duration_s, 0.01)
-    samples = [trajectory.sample(float(t)) for t in times]
-    velocity = np.array([s.velocity_ned_m_s for s in samples])
-    speed = float(np.max(np.linalg.norm(velocity, axis=1)))
-    implied = np.linalg.norm(np.diff(velocity, axis=0), axis=1) / 0.01
-    acceleration = max(
-        float(np.max(np.linalg.norm([s.acceleration_ned_m_s2 for s in samples], axis=1))),
-        float(np.max(implied)) if len(implied) else 0.0,
-    )
-    if speed > limits.max_speed_m_s:
-        return f"speed {speed:.2f} m/s exceeds max_speed_m_s {limits.max_speed_m_s}"
-    if acceleration > limits.max_acceleration_m_s2:
-        return (
-            f"acceleration {acceleration:.2f} m/s^2 exceeds max_acceleration_m_s2 "
-            f"{limits.max_acceleration_m_s2}"
-        )
-    return None
+    return limits_violation(trajectory, Limits())
 
 
 def _save_policy(path: Path, agent: Any, reference: str) -> list[str]:

@@ -25,7 +25,7 @@ from sim_link.autopilot import controller as ctl
 from sim_link.autopilot.vehicle_sim import BatchRollout, trajectory_setpoints
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, Load, QuadrotorParams, hummingbird
-from vehicle.interface import PolynomialTrajectory, Trajectory
+from vehicle.interface import Limits, PolynomialTrajectory, Trajectory
 
 RESIDUAL_WINDOW_S = 5.0
 
@@ -115,6 +115,26 @@ def _sample_polynomial(
     acceleration = np.einsum("kad,kd->ka", coefficients[:, :, 2:], d2)
     moving = ((t > 0.0) & (t < trajectory.duration_s))[:, None]
     return position, np.where(moving, velocity, 0.0), np.where(moving, acceleration, 0.0)
+
+
+def limits_violation(trajectory: Trajectory, limits: Limits) -> str | None:
+    """Why a vehicle with ``limits`` would refuse ``trajectory`` for its speed or acceleration
+    (None: it would not), checked on a 100 Hz grid; the acceleration also counts what the
+    velocity samples imply between grid points. The vehicle's own check (``vehicle.safety``,
+    with the geofence) stays the authority; this one lets the ground station refuse early."""
+    t = np.linspace(0.0, trajectory.duration_s, max(2, math.ceil(trajectory.duration_s * 100) + 1))
+    _, velocity, acceleration = sample_trajectory(trajectory, t)
+    speed = np.linalg.norm(velocity, axis=1)
+    implied = np.linalg.norm(np.diff(velocity, axis=0), axis=1) / np.diff(t)
+    accel = np.maximum(np.linalg.norm(acceleration, axis=1), np.append(implied, 0.0))
+    for name, values, limit, unit in (
+        ("max_speed_m_s", speed, limits.max_speed_m_s, "m/s"),
+        ("max_acceleration_m_s2", accel, limits.max_acceleration_m_s2, "m/s^2"),
+    ):
+        k = int(np.argmax(values))
+        if values[k] > limit * (1.0 + 1e-6):
+            return f"{values[k]:.2f} {unit} at t={t[k]:.2f} s exceeds {name} {limit:g}"
+    return None
 
 
 class InProcessPlant:

@@ -16,7 +16,11 @@ def test_a_plan_over_the_mission_limits_is_refused_before_take_off() -> None:
     # 2 m in 4 s: the cubic peaks at 0.75 m/s and 0.75 m/s^2.
     trajectory = cubic_chain(start, np.array([[2.0, 0.0, -1.5]]), 4.0)
     check_limits(trajectory, Limits(max_speed_m_s=0.8, max_acceleration_m_s2=0.8), 1)
-    with pytest.raises(FleetError, match=r"vehicle 3: .* 0\.75 .* limits\.max_speed_m_s 0\.5"):
+    with pytest.raises(
+        FleetError, match=r"vehicle 3: .* 0\.75 m/s at t=2\.00 s exceeds max_speed_m_s 0\.5"
+    ):
         check_limits(trajectory, Limits(max_speed_m_s=0.5), 3)
-    with pytest.raises(FleetError, match=r"limits\.max_acceleration_m_s2 0\.5"):
+    with pytest.raises(
+        FleetError, match=r"0\.75 m/s\^2 at t=\S+ s exceeds max_acceleration_m_s2 0\.5"
+    ):
         check_limits(trajectory, Limits(max_acceleration_m_s2=0.5), 1)
