@@ -220,7 +220,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             f"{source}: trajectory.method: must be one of "
             f"{', '.join(TRAJECTORY_METHODS)}, got {method!r}"
         )
-    dp_model = t.get("dp_model", "kinematic")
+    dp_model = t.get("dp_model", "closed-loop")
     if dp_model not in DP_MODELS:
         raise MissionError(
             f"{source}: trajectory.dp_model: must be one of {', '.join(DP_MODELS)}, "

@@ -134,6 +134,7 @@ def shared_payload_plant(mission: Mission) -> SharedPayloadPlant:
 SETTLED_SWING_DEG = 0.3
 SETTLED_FOR_S = 1.0
 SETTLE_TIMEOUT_S = 15.0
+START_SWING_WINDOW_S = 1.0  # the summary's start_swing_deg: the swing the move started with
 
 
 def wait_loads_settled(
@@ -183,6 +184,14 @@ def summarize(
         if move_end <= t.sample_unix_s <= move_end + RESIDUAL_WINDOW_S and t.load_valid
     ]
     swing = max((max(abs(a) for a in t.load_angles_rad) for t in window), default=math.nan)
+    before_start = [
+        t
+        for t in samples
+        if start_unix_s - START_SWING_WINDOW_S <= t.sample_unix_s <= start_unix_s and t.load_valid
+    ]
+    start_swing = max(
+        (max(abs(a) for a in t.load_angles_rad) for t in before_start), default=math.nan
+    )
     tracking = [
         float(np.linalg.norm(np.subtract(t.position_ned_m, t.reference_position_ned_m)))
         for t in samples
@@ -194,6 +203,7 @@ def summarize(
     return {
         "id": vehicle_id,
         "residual_swing_deg": rounded(math.degrees(swing), 3),
+        "start_swing_deg": rounded(math.degrees(start_swing), 3),
         "tracking_rms_m": rounded(math.sqrt(float(np.mean(np.square(tracking)))), 4)
         if tracking
         else None,

@@ -9,7 +9,11 @@ Input format (a load-angle log), either
 
 - CSV: a header line ``t,phi,theta`` then one row per sample: time [s], phi_L [rad],
   theta_L [rad], in the plant's convention (ARCHITECTURE.md); other columns are ignored, or
-- NPZ: ``numpy.savez(path, t=..., phi=..., theta=...)`` with the same units.
+- NPZ: ``numpy.savez(path, t=..., phi=..., theta=...)`` with the same units, or
+- a Rerun recording (``.rrd``, ``loadlift sitl --record``): one vehicle's load-angle series
+  (``/plots/vehicleN/load_angle``), with time counted from that vehicle's first sample. The
+  telemetry arrives about every 20 ms with jitter, so it is interpolated onto an even grid at
+  its median step.
 
 Samples must be evenly spaced (the rate is taken from the median step). ``write_log`` writes the
 CSV form. Cut the part of the flight to analyze with ``start_s`` / ``end_s`` (the seed keeps the
@@ -57,8 +61,11 @@ class LoadAngleLog:
         return LoadAngleLog(self.t_s[keep], self.phi_rad[keep], self.theta_rad[keep])
 
 
-def read_log(path: Path) -> LoadAngleLog:
-    """Read a CSV or NPZ load-angle log (see the module docstring); ``ValueError`` if bad."""
+def read_log(path: Path, vehicle_id: int = 1) -> LoadAngleLog:
+    """Read a CSV, NPZ or ``.rrd`` load-angle log (see the module docstring; ``vehicle_id``
+    picks the vehicle of a recording); ``ValueError`` if bad."""
+    if path.suffix.lower() == ".rrd":
+        return read_recorded_load_angles(path, vehicle_id)
     if path.suffix.lower() == ".npz":
         with np.load(path) as data:
             missing = [k for k in ("t", "phi", "theta") if k not in data]
@@ -80,6 +87,47 @@ def read_log(path: Path) -> LoadAngleLog:
                 raise ValueError(f"{path}:{line}: t, phi, theta must be numbers") from None
     data = np.array(rows, float).reshape(-1, 3)
     return LoadAngleLog(data[:, 0], data[:, 1], data[:, 2])
+
+
+def read_recorded_load_angles(path: Path, vehicle_id: int = 1) -> LoadAngleLog:
+    """One vehicle's load angles from a Rerun recording, on an even time grid."""
+    from groundstation.viz.rerun_sink import read_recording
+
+    if not path.is_file():
+        raise ValueError(f"no such recording: {path}")
+    try:
+        recording = read_recording(path)
+    except (OSError, RuntimeError) as failure:
+        raise ValueError(f"not a readable Rerun recording ({failure})") from None
+    series = {}
+    for signal in SIGNALS:
+        entity = f"/plots/vehicle{vehicle_id}/load_angle/{signal}_deg"
+        found = recording.components.get((entity, "Scalars:scalars"))
+        if found is None or found.times_ns is None or not found.rows:
+            recorded = sorted(
+                {p.split("/")[2] for p in recording.entity_paths() if p.startswith("/plots/")}
+            )
+            raise ValueError(
+                f"the recording has no load angles for vehicle {vehicle_id}"
+                f" (it has: {', '.join(recorded) or 'none'}); choose one with --vehicle"
+            )
+        values = np.array([row[0] if row else math.nan for row in found.rows], float)
+        series[signal] = (found.times_ns, np.radians(values))
+    # phi and theta are logged together; keep the samples both have, once each.
+    t_ns, phi = series["phi"]
+    theta_t_ns, theta = series["theta"]
+    if not np.array_equal(t_ns, theta_t_ns):
+        raise ValueError("the recording's phi and theta samples do not share their times")
+    t_ns, first = np.unique(t_ns, return_index=True)
+    t = (t_ns - t_ns[0]) * 1e-9
+    phi, theta = phi[first], theta[first]
+    finite = np.isfinite(phi) & np.isfinite(theta)
+    t, phi, theta = t[finite], phi[finite], theta[finite]
+    if len(t) < 8:
+        raise ValueError(f"vehicle {vehicle_id}: only {len(t)} load-angle samples recorded")
+    step = float(np.median(np.diff(t)))
+    grid = np.arange(0.0, t[-1] + 1e-9, step)
+    return LoadAngleLog(grid, np.interp(grid, t, phi), np.interp(grid, t, theta))
 
 
 def write_log(path: Path, t_s: np.ndarray, phi_rad: np.ndarray, theta_rad: np.ndarray) -> None:

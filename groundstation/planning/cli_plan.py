@@ -58,8 +58,11 @@ def add_plan_parser(subparsers: Any) -> None:
     swing.add_argument(
         "--dp-model",
         choices=["kinematic", "closed-loop"],
-        default="kinematic",
-        help="dp: the seed's kinematic vehicle, or the vehicle with its tracking controller",
+        default="closed-loop",
+        help=(
+            "dp: the vehicle with its tracking controller, or the seed's kinematic vehicle "
+            "(a double integrator: about 0.27 of the cubic on this plant, see the README)"
+        ),
     )
     swing.add_argument(
         "--max-rollouts", type=int, default=300, help="nelder-mead: flights allowed for learning"
@@ -105,13 +108,18 @@ def add_analyze_parser(subparsers: Any) -> Any:
         help="total power of the load-angle signals (Welch PSD), like the seed's table 5.1",
         description=(
             "Total power of phi_L and theta_L [deg^2] from Welch's power spectral density. "
-            "FILE: CSV with header t,phi,theta (s, rad) or NPZ with arrays t, phi, theta. "
+            "FILE: CSV with header t,phi,theta (s, rad), NPZ with arrays t, phi, theta, or a "
+            "Rerun recording (.rrd, from `loadlift sitl --record`; times from the vehicle's "
+            "first sample). "
             "Give the initial-trajectory log first and the optimized one second to compare."
         ),
     )
     psd.add_argument("files", type=Path, nargs="+", metavar="FILE")
     psd.add_argument("--start-s", type=float, default=None, help="analyze from this time")
     psd.add_argument("--end-s", type=float, default=None, help="analyze up to this time")
+    psd.add_argument(
+        "--vehicle", type=int, default=1, help="the vehicle whose load to analyze in a recording"
+    )
     psd.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
     psd.set_defaults(handler=run_analyze_psd)
     return kinds
@@ -299,7 +307,7 @@ def run_analyze_psd(args: argparse.Namespace) -> int:
     results: list[dict[str, Any]] = []
     for path in args.files:
         try:
-            log = read_log(path).between(args.start_s, args.end_s)
+            log = read_log(path, args.vehicle).between(args.start_s, args.end_s)
             powers = load_angle_power(log)
         except (OSError, ValueError) as failure:
             print(f"loadlift analyze psd: {path}: {failure}", file=sys.stderr)

@@ -22,7 +22,7 @@ def plan_trajectory(
     params: QuadrotorParams,
     load: Load | None,
     *,
-    dp_model: str = "kinematic",
+    dp_model: str = "closed-loop",
     max_rollouts: int = 300,
     trajectory_id: str | None = None,
 ) -> PlanResult:

@@ -12,6 +12,12 @@ sqrt(1 - zeta^2))``:
 Position, velocity and acceleration are all convolved, so the controller's feed-forward stays
 consistent with the position reference. The shaped move lasts the base move plus the shaper's
 duration.
+
+The cubic ends with an acceleration step (``6 d / T^2``), and so does each shaped copy, by its
+amplitude's share. The plant's load angles are measured from the thrust axis (the seed's), so
+when the vehicle levels out after the move they read about ``step / g`` although the load hangs
+still: on the reference maneuver that is all of ZV's and ZVD's residual (README, Swing-free
+planning).
 """
 
 from __future__ import annotations

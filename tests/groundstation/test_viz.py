@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import socket
@@ -430,3 +431,23 @@ def _replace(telemetry: Telemetry, **changes: object) -> Telemetry:
     from dataclasses import replace
 
     return replace(telemetry, **changes)
+
+
+def test_analyze_psd_reads_a_vehicles_load_angles_from_a_recording(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from groundstation.cli import main as loadlift
+
+    path = tmp_path / "swing.rrd"
+    with RerunSink(recording_path=path, viewer=ViewerMode.NONE, vehicle_ids=[1]) as sink:
+        for i in range(1000):  # 10 s at 100 Hz, the load dropping out for samples 50..59
+            sink.log_telemetry(sample(1, i))
+    assert loadlift(["analyze", "psd", str(path), "--vehicle", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["files"][0]
+    # phi = 0.3 rad sin(2 pi 0.6 t): the power of a sine is amplitude^2 / 2.
+    assert result["phi_total_power_deg2"] == pytest.approx(math.degrees(0.3) ** 2 / 2, rel=0.05)
+    assert result["theta_total_power_deg2"] == pytest.approx(math.degrees(0.2) ** 2 / 2, rel=0.05)
+    assert result["phi_peak_hz"] == pytest.approx(0.6, abs=0.1)
+    assert result["samples"] == pytest.approx(1000, abs=2)
+    assert loadlift(["analyze", "psd", str(path), "--vehicle", "3"]) == 2
+    assert "no load angles for vehicle 3 (it has: vehicle1)" in capsys.readouterr().err
