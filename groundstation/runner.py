@@ -273,8 +273,11 @@ def run_mission(
             record = link.latest(i)
             if record is None:
                 raise FleetError(f"vehicle {i}: no telemetry")
-            hover = np.array(record.telemetry.position_ned_m)
-            trajectories[i] = shifted(trajectories[i], hover - predicted[i])
+            # North and east from where the vehicle hovers; down stays the take-off altitude,
+            # which the vehicle holds (its climb may still be closing the last centimetres).
+            drift = np.array(record.telemetry.position_ned_m) - predicted[i]
+            drift[2] = 0.0
+            trajectories[i] = shifted(trajectories[i], drift)
             if on_plan is not None:
                 on_plan(i, trajectories[i])
         fleet.upload(trajectories)

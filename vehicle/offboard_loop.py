@@ -367,7 +367,11 @@ class VehicleNode:
             async with self._command_lock:
                 if self.mode != VehicleMode.TAKING_OFF:
                     return  # a command took over while we waited
+                # The autopilot calls the take-off done within 0.1 m and holds at the asked
+                # altitude; hover there too, not where the climb happened to be.
+                take_off_down_m = float(self.hold_point[2])
                 self._hold_here()
+                self.hold_point[2] = take_off_down_m
                 try:
                     await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
                 except AutopilotError as error:
