@@ -20,7 +20,13 @@ from typing import Any
 
 from groundstation.fault_run import FaultRun, check_faults
 from groundstation.mission import Mission, MissionError, load_mission
-from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn
+from groundstation.processes import (
+    Child,
+    free_tcp_port,
+    free_udp_block,
+    spawn,
+    wait_plant_ready,
+)
 
 
 @dataclass(frozen=True)
@@ -192,6 +198,7 @@ def run_sitl(config: SitlConfig) -> int:
             )
         )
         named["sim_link"] = children[0]
+        wait_plant_ready(children[0], config.timeout_s)
         if specs:
             fault_run = FaultRun(
                 specs, [v.id for v in mission.vehicles], fault_port, events_path, observer

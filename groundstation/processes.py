@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -102,3 +103,37 @@ def spawn(name: str, args: list[str], logs: Path, *, to_terminal: bool = False) 
         start_new_session=True,
     )
     return Child(name, popen, log_path, log_file)
+
+
+PLANT_READY_MARK = "; ready after "  # the line sim_link prints once its endpoints are up
+PLANT_COMPILE_NOTE_AFTER_S = 3.0
+
+
+def wait_plant_ready(child: Child, timeout_s: float) -> None:
+    """Wait until the sim_link ``child`` has its plant compiled and its MAVLink endpoints up,
+    so vehicle processes started next do not spend their autopilot timeout on numba's first
+    compile. Raises ``RuntimeError`` when the child dies or ``timeout_s`` passes."""
+    started = time.monotonic()
+    noted = False
+    while True:
+        if child.log_path is not None and PLANT_READY_MARK in child.log_path.read_text(
+            errors="replace"
+        ):
+            return
+        if child.popen.poll() is not None:
+            raise RuntimeError(
+                f"{child.name} exited with code {child.popen.returncode} while starting:\n"
+                f"{child.tail()}"
+            )
+        waited = time.monotonic() - started
+        if waited > timeout_s:
+            raise RuntimeError(f"{child.name} was not ready within {timeout_s:.0f} s")
+        if not noted and waited > PLANT_COMPILE_NOTE_AFTER_S:
+            noted = True
+            print(
+                f"loadlift sitl: {child.name} is compiling the plant (the first run on this "
+                "machine takes about a minute; later runs load it from the cache)",
+                file=sys.stderr,
+                flush=True,
+            )
+        time.sleep(0.1)

@@ -153,18 +153,7 @@ class World:
             starts = np.array([(0.0, config.spacing_m * i, 0.0) for i in range(config.vehicles)])
         try:
             for i in range(config.vehicles):
-                vehicle = SimulatedVehicle(
-                    preset(config.preset),
-                    config.make_load(),
-                    config.cog_offset_m,
-                    config.gains,
-                    config.dt_s,
-                    controller=config.controller,
-                    law_gains=config.law_gains,
-                    carried_mass_kg=0.0 if payload is None else payload.mass_kg / config.vehicles,
-                )
-                vehicle.reset(starts[i])
-                autopilot = Px4Autopilot(vehicle, config.autopilot)
+                autopilot = Px4Autopilot(_vehicle(config, starts[i]), config.autopilot)
                 self.endpoints.append(
                     FaultyEndpoint(
                         i,
@@ -299,6 +288,40 @@ class World:
         }
 
 
+def _vehicle(config: WorldConfig, start_ned_m: np.ndarray) -> SimulatedVehicle:
+    payload = config.shared_payload
+    vehicle = SimulatedVehicle(
+        preset(config.preset),
+        config.make_load(),
+        config.cog_offset_m,
+        config.gains,
+        config.dt_s,
+        controller=config.controller,
+        law_gains=config.law_gains,
+        carried_mass_kg=0.0 if payload is None else payload.mass_kg / config.vehicles,
+    )
+    vehicle.reset([float(v) for v in start_ned_m])
+    return vehicle
+
+
+def warm_up(config: WorldConfig) -> float:
+    """Compile (or load from numba's cache) every kernel the world's tick runs, on a scratch
+    plant with no sockets, so the first real tick keeps time and a client that is already
+    looking for the autopilot is not left waiting. Returns the seconds it took."""
+    started = time.monotonic()
+    vehicles = [_vehicle(config, np.zeros(3)) for _ in range(max(1, min(config.vehicles, 2)))]
+    autopilot = Px4Autopilot(vehicles[0], config.autopilot)
+    autopilot.update(0.0)
+    steps = round(config.tick_s / config.dt_s)
+    if config.shared_payload is not None:
+        fleet = PayloadFleet(vehicles, config.shared_payload)
+        fleet.advance(steps)
+        fleet.cable_samples()
+    else:
+        vehicles[0].advance(steps)
+    return time.monotonic() - started
+
+
 def main(config: WorldConfig) -> None:
     """Run the world until SIGINT/SIGTERM (or ``config.duration_s``), then close every socket."""
     stop = threading.Event()
@@ -308,6 +331,10 @@ def main(config: WorldConfig) -> None:
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        print(
+            "sim_link: preparing the plant (the first run compiles it)", file=sys.stderr, flush=True
+        )
+        prepared_s = warm_up(config)
         with World(config) as world:
             ports = ", ".join(
                 f"vehicle {e.system_id}: "
@@ -326,7 +353,8 @@ def main(config: WorldConfig) -> None:
             )
             print(
                 f"sim_link: {config.vehicles} vehicle(s), load {load}, "
-                f"controller {config.controller.value}, speed x{config.speed}{signing}; {ports}",
+                f"controller {config.controller.value}, speed x{config.speed}{signing}; {ports}"
+                f"; ready after {prepared_s:.1f} s",
                 file=sys.stderr,
                 flush=True,
             )
