@@ -297,6 +297,7 @@ def plot_flights(path: Path, logs: list[Any], method: str) -> None:
     bottom.grid(alpha=0.3)
     figure.suptitle(f"Swing-free reference maneuver: cubic vs {method}")
     figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
     plt.close(figure)
 

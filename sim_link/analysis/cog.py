@@ -245,5 +245,6 @@ def plot_cog_step(run: CogStepRun, path: str | Path) -> None:
         f"CoG step at t = {run.step_time_s:g} s: {run.controller.value}, load {run.load.value}"
     )
     fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)

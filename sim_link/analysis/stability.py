@@ -425,5 +425,6 @@ def plot_stability(
     axes[2].set_yscale("log")
     axes[2].set_title(f"{result['controller']}: max Re(lambda), boundary at 0")
     fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
