@@ -1,4 +1,4 @@
-"""The dependency rule of ARCHITECTURE.md, checked on the import statements."""
+"""The dependency rule of docs/conventions.md, checked on the import statements."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 interface), through MAVSDK's asyncio API. This is the only module of ``vehicle`` that imports
 ``mavsdk``; everything else sees ``AutopilotLink``, ``AutopilotState`` and ``AutopilotError``.
 
-Conventions at this edge (ARCHITECTURE.md): SI units and radians in, degrees only where MAVSDK
+Conventions at this edge (docs/conventions.md): SI units and radians in, degrees only where MAVSDK
 wants them; world NED, body FRD, quaternions (w, x, y, z) rotating FRD to NED.
 
 Behaviour worth knowing:

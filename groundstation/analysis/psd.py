@@ -8,12 +8,13 @@ total power ``P_tot``. Angles are converted to degrees first, as in the seed's t
 Input format (a load-angle log), either
 
 - CSV: a header line ``t,phi,theta`` then one row per sample: time [s], phi_L [rad],
-  theta_L [rad], in the plant's convention (ARCHITECTURE.md); other columns are ignored, or
+  theta_L [rad], in the plant's convention (docs/conventions.md); other columns are ignored, or
 - NPZ: ``numpy.savez(path, t=..., phi=..., theta=...)`` with the same units, or
 - a Rerun recording (``.rrd``, ``loadlift sitl --record``): one vehicle's load-angle series
-  (``/plots/vehicleN/load_angle``), with time counted from that vehicle's first sample. The
-  telemetry arrives about every 20 ms with jitter, so it is interpolated onto an even grid at
-  its median step.
+  (``/plots/vehicleN/load_angle``), with time counted from that vehicle's first sample, and
+  only while it flies (at least ``AIRBORNE_M`` above the lowest point it was seen at): on the ground
+  the load lies beside the vehicle and its angle is not a swing. The telemetry arrives about
+  every 20 ms with jitter, so it is interpolated onto an even grid at its median step.
 
 Samples must be evenly spaced (the rate is taken from the median step). ``write_log`` writes the
 CSV form. Cut the part of the flight to analyze with ``start_s`` / ``end_s`` (the seed keeps the
@@ -31,6 +32,7 @@ import numpy as np
 from scipy.signal import welch
 
 SIGNALS = ("phi", "theta")
+AIRBORNE_M = 0.3  # a recording's samples count from this height above its lowest one
 
 
 @dataclass(frozen=True)
@@ -118,15 +120,29 @@ def read_recorded_load_angles(path: Path, vehicle_id: int = 1) -> LoadAngleLog:
     theta_t_ns, theta = series["theta"]
     if not np.array_equal(t_ns, theta_t_ns):
         raise ValueError("the recording's phi and theta samples do not share their times")
+    down = recording.components.get(
+        (f"/plots/vehicle{vehicle_id}/position/down_m", "Scalars:scalars")
+    )
+    if down is None or down.times_ns is None or not np.array_equal(down.times_ns, t_ns):
+        raise ValueError(f"vehicle {vehicle_id}: the recording has no altitude beside the angles")
+    height = -np.array([row[0] if row else math.nan for row in down.rows], float)
     t_ns, first = np.unique(t_ns, return_index=True)
     t = (t_ns - t_ns[0]) * 1e-9
-    phi, theta = phi[first], theta[first]
+    phi, theta, height = phi[first], theta[first], height[first]
     finite = np.isfinite(phi) & np.isfinite(theta)
-    t, phi, theta = t[finite], phi[finite], theta[finite]
-    if len(t) < 8:
-        raise ValueError(f"vehicle {vehicle_id}: only {len(t)} load-angle samples recorded")
+    ground = np.nanmin(height)
+    # A recording without a take-off or landing in it is all flight (or all ground).
+    flying = finite & ((height >= ground + AIRBORNE_M) | (np.nanmax(height) < ground + AIRBORNE_M))
+    if np.count_nonzero(flying) < 8:
+        raise ValueError(
+            f"vehicle {vehicle_id}: only {np.count_nonzero(flying)} load-angle samples while "
+            f"flying (at least {AIRBORNE_M} m up)"
+        )
+    airborne = slice(int(np.flatnonzero(flying)[0]), int(np.flatnonzero(flying)[-1]) + 1)
+    keep = flying[airborne]
+    t, phi, theta = t[airborne][keep], phi[airborne][keep], theta[airborne][keep]
     step = float(np.median(np.diff(t)))
-    grid = np.arange(0.0, t[-1] + 1e-9, step)
+    grid = np.arange(t[0], t[-1] + 1e-9, step)
     return LoadAngleLog(grid, np.interp(grid, t, phi), np.interp(grid, t, theta))
 
 

@@ -317,6 +317,8 @@ def run_analyze_psd(args: argparse.Namespace) -> int:
             {
                 "file": str(path),
                 "samples": len(log.t_s),
+                "from_s": round(float(log.t_s[0]), 3),
+                "to_s": round(float(log.t_s[-1]), 3),
                 **{f"{p.signal}_total_power_deg2": round(p.total_power_deg2, 6) for p in powers},
                 **{f"{p.signal}_peak_hz": round(p.peak_frequency_hz, 4) for p in powers},
             }
@@ -330,11 +332,14 @@ def run_analyze_psd(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{'file':40s} {'P_tot phi [deg^2]':>18s} {'P_tot theta [deg^2]':>20s}")
+        print(
+            f"{'file':40s} {'from-to [s]':>13s} {'P_tot phi [deg^2]':>18s}"
+            f" {'P_tot theta [deg^2]':>20s}"
+        )
         for row in results:
             print(
-                f"{row['file']:40s} {row['phi_total_power_deg2']:18.6f}"
-                f" {row['theta_total_power_deg2']:20.6f}"
+                f"{row['file']:40s} {row['from_s']:6.2f}-{row['to_s']:<6.2f}"
+                f" {row['phi_total_power_deg2']:18.6g} {row['theta_total_power_deg2']:20.6g}"
             )
         for signal in ("phi", "theta"):
             if f"{signal}_power_ratio" in summary:

@@ -8,7 +8,7 @@ in parallel; a live vehicle flown through the stack can implement the same proto
 
 The reference is sampled every ``sample_period_s`` (position, velocity and acceleration
 feed-forward) and each sample is held until the next, as the vehicle's offboard loop does.
-Residual swing (ARCHITECTURE.md) is the largest |phi_L| or |theta_L| in the 5 s after the move
+Residual swing (docs/conventions.md) is the largest |phi_L| or |theta_L| in the 5 s after the move
 ends; the move ends at the trajectory's ``duration_s``.
 """
 

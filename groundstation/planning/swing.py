@@ -2,7 +2,7 @@
 
 The load model is the seed's (chapter 5): the reference point is kinematic (a double integrator
 driven by the reference acceleration) and the load is a pendulum hung from it. Angles follow the
-plant's convention (ARCHITECTURE.md, seed section 2.3) with the suspension frame level, i.e.
+plant's convention (docs/conventions.md, seed section 2.3) with the suspension frame level, i.e.
 world-aligned: the cable direction is ``e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]``
 (NED), so a north acceleration ``a`` swings the load back with
 ``theta'' = -(a cos(theta) + g sin(theta)) / l`` and an east acceleration gives
@@ -58,7 +58,7 @@ class SwingFreeProblem:
     def reference_maneuver(
         cls, distance_m: float = 2.0, duration_s: float = 4.0, altitude_m: float = 1.5
     ) -> SwingFreeProblem:
-        """ARCHITECTURE.md's reference maneuver: hover 1.5 m up, move 2 m north in 4 s."""
+        """docs/conventions.md's reference maneuver: hover 1.5 m up, move 2 m north in 4 s."""
         start = (0.0, 0.0, -altitude_m)
         return cls(start, ((distance_m, 0.0, -altitude_m),), duration_s)
 

@@ -781,7 +781,7 @@ def _rotation_matrices(q_wxyz: np.ndarray) -> np.ndarray:
 
 def _suspended_offset(angles_rad: np.ndarray, cable_length_m: float) -> np.ndarray:
     """Load angles (phi_L, theta_L), N x 2 -> load offset in the suspension (= body) frame,
-    ``l [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]`` (ARCHITECTURE.md)."""
+    ``l [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]`` (docs/conventions.md)."""
     phi, theta = angles_rad[:, 0], angles_rad[:, 1]
     return cable_length_m * np.stack(
         [np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(theta) * np.cos(phi)], axis=1

@@ -201,7 +201,7 @@ hummingbird = QuadrotorParams(
     linear_damping_n_s_m=(0.05, 0.05, 0.05),
     angular_damping_n_m_s=(1e-4, 1e-4, 1e-4),
 )
-"""AscTec Hummingbird, the seed's experimental platform (numbers from ARCHITECTURE.md)."""
+"""AscTec Hummingbird, the seed's experimental platform (the reference vehicle)."""
 
 REFERENCE_SLUNG_LOAD = SlungLoad(mass_kg=0.1, cable_length_m=0.6)
 """The reference scenario's load: 0.1 kg on a 0.6 m cable hung from the body origin."""

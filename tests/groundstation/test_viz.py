@@ -440,6 +440,14 @@ def test_analyze_psd_reads_a_vehicles_load_angles_from_a_recording(
 
     path = tmp_path / "swing.rrd"
     with RerunSink(recording_path=path, viewer=ViewerMode.NONE, vehicle_ids=[1]) as sink:
+        for i in range(-100, 0):  # 1 s on the ground first, the load lying beside the vehicle
+            record = sample(1, i)
+            on_ground = _replace(
+                record.telemetry,
+                position_ned_m=(0.0, 1.5, 0.0),
+                load_angles_rad=(0.0, -math.pi / 2),
+            )
+            sink.log_telemetry(TelemetryRecord(on_ground, record.arrival_unix_s))
         for i in range(1000):  # 10 s at 100 Hz, the load dropping out for samples 50..59
             sink.log_telemetry(sample(1, i))
     assert loadlift(["analyze", "psd", str(path), "--vehicle", "1", "--json"]) == 0
@@ -449,5 +457,6 @@ def test_analyze_psd_reads_a_vehicles_load_angles_from_a_recording(
     assert result["theta_total_power_deg2"] == pytest.approx(math.degrees(0.2) ** 2 / 2, rel=0.05)
     assert result["phi_peak_hz"] == pytest.approx(0.6, abs=0.1)
     assert result["samples"] == pytest.approx(1000, abs=2)
+    assert result["from_s"] == pytest.approx(1.0, abs=0.02)  # from the take-off on
     assert loadlift(["analyze", "psd", str(path), "--vehicle", "3"]) == 2
     assert "no load angles for vehicle 3 (it has: vehicle1)" in capsys.readouterr().err

@@ -27,7 +27,7 @@ from typing import Any
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-CABLE_LENGTH_M = 0.6  # sim_link's default slung load (ARCHITECTURE.md reference scenario)
+CABLE_LENGTH_M = 0.6  # sim_link's default slung load (docs/conventions.md reference scenario)
 HOVER_ALTITUDE_M = 1.5
 TARGET_NED_M = (1.0, 0.0, -HOVER_ALTITUDE_M)
 
