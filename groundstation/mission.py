@@ -138,7 +138,15 @@ def load_mission(
         raise MissionError(f"{source}: not valid TOML ({error})") from None
     except OSError as error:
         raise MissionError(f"{source}: cannot read ({error.strerror})") from None
+    if vehicles is not None and not 1 <= vehicles <= 16:
+        raise MissionError(f"--vehicles must be 1..16, got {vehicles}")
     if trajectory_file is not None:
+        from groundstation.learning.flown import load_trajectory_file
+
+        try:
+            load_trajectory_file(Path(trajectory_file))
+        except ValueError as error:
+            raise MissionError(f"--trajectory: {error}") from None
         table = data.setdefault("trajectory", {})
         if isinstance(table, dict):
             table["method"] = "file"
@@ -361,6 +369,12 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
         )
     if plant.load == "shared":
         _check_shared_payload(source, plant, method, vehicle_specs)
+    if not limits.min_altitude_m <= trajectory.altitude_m <= limits.max_altitude_m:
+        raise MissionError(
+            f"{source}: trajectory.altitude_m: {trajectory.altitude_m} is outside the vehicles' "
+            f"[limits] min_altitude_m {limits.min_altitude_m} .. max_altitude_m "
+            f"{limits.max_altitude_m}; lower it or raise the limit"
+        )
     return Mission(
         name,
         description,

@@ -75,6 +75,11 @@ def test_shipped_missions_load() -> None:
             "obstacles[0]",
             "min_ned_m must be <",
         ),
+        (
+            "name = 'x'\n[trajectory]\naltitude_m = 20.0\nwaypoints_ned_m = [[1,0,0]]\n",
+            "trajectory.altitude_m",
+            "outside the vehicles' [limits] min_altitude_m 0.3 .. max_altitude_m 10.0",
+        ),
         ("name = 'x'\n[trajectory\n", "", "not valid TOML"),
         (
             "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[plant]\ncontroller = 'pid'\n",
@@ -93,6 +98,13 @@ def test_bad_missions_name_file_field_and_rule(
     message = str(error.value)
     assert message.startswith(str(path))
     assert field in message and rule in message, message
+
+
+def test_bad_command_line_overrides_are_named_as_options(tmp_path: Path) -> None:
+    with pytest.raises(MissionError, match=r"^--vehicles must be 1..16, got 0$"):
+        load_mission("default", vehicles=0)
+    with pytest.raises(MissionError, match=r"^--trajectory: .*missing.json: cannot read"):
+        load_mission("default", trajectory_file=str(tmp_path / "missing.json"))
 
 
 def test_unknown_mission_lists_the_shipped_ones() -> None:
