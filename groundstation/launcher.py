@@ -315,8 +315,11 @@ def run_sitl(config: SitlConfig) -> int:
         print(json.dumps(summary))
     else:
         print(f"mission {summary.get('mission')}: {'ok' if summary.get('ok') else 'FAILED'}")
-        if "error" in summary:
-            print(f"  error: {summary['error']}")
+        for key in ("error", "land_error"):
+            if key in summary:
+                print(f"  {key.replace('_', ' ')}: {summary[key]}")
+        for warning in summary.get("warnings", []):
+            print(f"  warning: {warning}")
         for vehicle in summary.get("vehicles", []):
             print("  " + "  ".join(f"{k}={v}" for k, v in vehicle.items()))
         if "note" in summary:

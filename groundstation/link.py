@@ -229,6 +229,7 @@ class FleetLink:
 
     def send_raw(self, vehicle_id: int, payload: bytes, timeout_s: float = 10.0) -> CommandReply:
         """Send a command payload; the reply, or a rejection saying nobody answered."""
+        sent = time.monotonic()
         replies = self._session.get(
             self.keys.command(vehicle_id), payload=payload, timeout=timeout_s
         )
@@ -239,4 +240,10 @@ class FleetLink:
                 return CommandReply.decode(reply.ok.payload.to_bytes())
             except MessageError as error:
                 return CommandReply(False, f"malformed reply: {error}", "")
+        waited = time.monotonic() - sent
+        if waited < 0.9 * timeout_s:
+            # Zenoh ends a query at once when no queryable matches: nobody is there.
+            return CommandReply(
+                False, f"vehicle {vehicle_id} is not reachable (no vehicle process answers)", ""
+            )
         return CommandReply(False, f"no reply from vehicle {vehicle_id} within {timeout_s} s", "")

@@ -134,10 +134,14 @@ def _print_summary(summary: dict[str, Any], json_output: bool, console: Console)
     if not json_output:
         state = "[green]ok[/green]" if summary.get("ok") else "[red]failed[/red]"
         console.print(f"mission {summary.get('mission')}: {state}")
-        if "error" in summary:
-            console.print(f"  error: {summary['error']}")
+        # soft_wrap: a summary line stays one line however wide the terminal (or a pipe) is.
+        for key in ("error", "land_error"):
+            if key in summary:
+                console.print(f"  {key.replace('_', ' ')}: {summary[key]}", soft_wrap=True)
+        for warning in summary.get("warnings", []):
+            console.print(f"  warning: {warning}", soft_wrap=True)
         for vehicle in summary.get("vehicles", []):
-            console.print("  " + "  ".join(f"{k}={v}" for k, v in vehicle.items()))
+            console.print("  " + "  ".join(f"{k}={v}" for k, v in vehicle.items()), soft_wrap=True)
         if "recording" in summary:
             console.print(
                 f"  recording: {summary['recording']} (open with: rerun {summary['recording']})"
