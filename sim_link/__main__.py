@@ -29,6 +29,16 @@ def _triple(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"expected numbers, got {text!r}") from None
 
 
+class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default unless its help already says it or there is none (None)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or "default" in text.lower():
+            return text
+        return super()._get_help_string(action) or text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sim_link",
@@ -38,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
             "its offboard/API link to UDP 14540+i (listen there with udpin://0.0.0.0:14540+i) "
             "and its ground-control link to 14550."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsFormatter,
     )
     parser.add_argument(
         "--vehicles", type=int, default=1, help=f"number of vehicles (1-{MAX_VEHICLES})"
@@ -134,7 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--local-port-base", type=int, default=14580, help="offboard link local port of instance 0"
     )
-    parser.add_argument("--gcs-local-port-base", type=int, default=18570)
+    parser.add_argument(
+        "--gcs-local-port-base",
+        type=int,
+        default=18570,
+        help="ground-control local port of instance 0",
+    )
     parser.add_argument("--gcs-port", type=int, default=14550, help="ground-control remote port")
     parser.add_argument(
         "--mavlink-signing-key",
