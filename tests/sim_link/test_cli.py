@@ -75,8 +75,9 @@ def test_sim_link_stops_on_sigint() -> None:
     )
     try:
         assert process.stderr is not None
-        first_line = process.stderr.readline()
-        assert first_line.startswith("sim_link: 1 vehicle(s)")
+        assert process.stderr.readline().startswith("sim_link: preparing the plant")
+        ready = process.stderr.readline()
+        assert ready.startswith("sim_link: 1 vehicle(s)") and "; ready after " in ready
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=10) == 0
         assert "stopped at" in process.stderr.read()
