@@ -142,7 +142,8 @@ def test_missions_fly_saved_trajectories(tmp_path: Path) -> None:
 
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "something else"}))
-    with pytest.raises(MissionError, match=r"trajectory\.file: .*bad\.json: format"):
+    # A file given on the command line is named as the option that gave it.
+    with pytest.raises(MissionError, match=r"^--trajectory: .*bad\.json: format"):
         load_mission("default", trajectory_file=str(bad))
-    with pytest.raises(MissionError, match=r"trajectory\.file: .*cannot read"):
+    with pytest.raises(MissionError, match=r"^--trajectory: .*cannot read"):
         load_mission("default", trajectory_file=str(tmp_path / "missing.json"))
