@@ -96,9 +96,28 @@ def _fail(command: str, error: Exception, code: int) -> int:
     return code
 
 
+def _stable_up_to(
+    offsets: Sequence[float],
+    row: Sequence[float | None],
+    row_status: Sequence[str],
+    boundary_m: float | None,
+) -> str:
+    """Where a row of the stability table stops being stable, for the human table."""
+    if boundary_m is not None:
+        return f"{100 * boundary_m:.2f}"
+    for offset, value, state in zip(offsets, row, row_status, strict=True):
+        if value is None:
+            lost = "no equilibrium" if state == "no_equilibrium" else "inertia not positive"
+            return f"< {100 * offset:.1f} ({lost} there)"
+        if value >= 0.0:
+            return f"< {100 * offset:.1f}"
+    return f">= {100 * offsets[-1]:.1f} (the whole grid)"
+
+
 def _print(result: dict[str, Any], as_json: bool, lines: Sequence[str]) -> None:
+    # With --json, stdout carries the JSON alone (pipe it to jq); the table goes to stderr.
     for line in lines:
-        print(line)
+        print(line, file=sys.stderr if as_json else sys.stdout)
     if as_json:
         print(json.dumps(result, allow_nan=False))
 
@@ -140,21 +159,31 @@ def run_stability(args: argparse.Namespace) -> int:
         return _fail("analyze stability", error, 2)
     except (OSError, RuntimeError) as error:
         return _fail("analyze stability", error, 1)
-    header = "inertia \\ CoG [cm] " + " ".join(f"{100 * v:7.1f}" for v in result["cog_offsets_m"])
+    offsets = result["cog_offsets_m"]
+    header = (
+        "inertia \\ CoG [cm] "
+        + " ".join(f"{100 * v:7.1f}" for v in offsets)
+        + "   stable up to [cm]"
+    )
     lines = [
         f"controller {result['controller']}, load {result['load']}: max Re(lambda) [1/s] at "
         "hover (n/a: inertia about the CoG not positive definite; noeq: no equilibrium found)",
         header,
     ]
     marks = {"unphysical": "    n/a", "no_equilibrium": "   noeq"}
-    rows = zip(result["inertia_scales"], result["max_real_part"], result["status"], strict=True)
-    for scale, row, row_status in rows:
+    rows = zip(
+        result["inertia_scales"],
+        result["max_real_part"],
+        result["status"],
+        result["boundary_cog_offset_m"],
+        strict=True,
+    )
+    for scale, row, row_status, boundary in rows:
         cells = " ".join(
             marks[state] if v is None else f"{v:7.2f}"
             for v, state in zip(row, row_status, strict=True)
         )
-        lines.append(f"x{scale:<17g} {cells}")
-    lines.append(f"boundary (CoG offset per inertia scale): {result['boundary_cog_offset_m']}")
+        lines.append(f"x{scale:<17g} {cells}   {_stable_up_to(offsets, row, row_status, boundary)}")
     lines.append(f"nominal hover stable: {result['nominal']['stable']}")
     if "plot" in result:
         lines.append(f"plot: {result['plot']}")
