@@ -60,6 +60,12 @@ class LoadAngleLog:
             keep &= self.t_s >= start_s
         if end_s is not None:
             keep &= self.t_s <= end_s
+        if np.count_nonzero(keep) < 8:
+            raise ValueError(
+                f"the window {start_s if start_s is not None else '-'} to "
+                f"{end_s if end_s is not None else '-'} s holds {np.count_nonzero(keep)} samples"
+                f" (8 needed); the log spans {self.t_s[0]:.2f} to {self.t_s[-1]:.2f} s"
+            )
         return LoadAngleLog(self.t_s[keep], self.phi_rad[keep], self.theta_rad[keep])
 
 
