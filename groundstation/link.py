@@ -224,6 +224,15 @@ class FleetLink:
         )
         return publisher.put
 
+    def offset_publisher(self, vehicle_id: int) -> Callable[[bytes], None]:
+        """A publisher on a vehicle's offset key (streamed per-step setpoints)."""
+        publisher = self._session.declare_publisher(
+            self.keys.offset(vehicle_id),
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=True,
+        )
+        return publisher.put
+
     def send(self, vehicle_id: int, command: Command, timeout_s: float = 10.0) -> CommandReply:
         return self.send_raw(vehicle_id, command.encode(), timeout_s)
 

@@ -48,6 +48,7 @@ class MessageType(enum.IntEnum):
     COMMAND = 3
     REPLY = 4
     HEARTBEAT = 5
+    OFFSET = 6
 
 
 # --- key expressions ---------------------------------------------------------------------------
@@ -87,6 +88,10 @@ class Keys:
 
     def command(self, vehicle_id: int | str = "*") -> str:
         return f"{self._vehicle_or_all(vehicle_id)}/command"
+
+    def offset(self, vehicle_id: int | str = "*") -> str:
+        """Streamed per-step setpoint offsets (``SetpointOffset``), ground to vehicle."""
+        return f"{self._vehicle_or_all(vehicle_id)}/offset"
 
     def alive(self, vehicle_id: int | str = "*") -> str:
         """Liveliness token of a vehicle process."""
@@ -139,6 +144,7 @@ class CommandKind(enum.Enum):
     START_TRAJECTORY = "start_trajectory"
     ABORT = "abort"
     START_CONSENSUS = "start_consensus"
+    START_OFFSETS = "start_offsets"
 
 
 # --- limits (the vehicle enforces them; planners plan within them) ------------------------
@@ -399,6 +405,7 @@ class Status:
     autopilot_connected: bool = False
     autopilot_url: str = ""
     consensus: str = ""  # a follower's consensus state ("following 1", "holding: ...")
+    offsets: str = ""  # the offset stream's state and its last rejected offset, if any
 
     def encode(self) -> bytes:
         body = {
@@ -413,6 +420,7 @@ class Status:
             "autopilot_connected": self.autopilot_connected,
             "autopilot_url": self.autopilot_url[:_STATUS_MAX_TEXT],
             "consensus": self.consensus[:_STATUS_MAX_TEXT],
+            "offsets": self.offsets[:_STATUS_MAX_TEXT],
         }
         return _frame(MessageType.STATUS, json.dumps(body).encode())
 
@@ -456,6 +464,7 @@ class Status:
             autopilot_connected=connected,
             autopilot_url=_text("status.autopilot_url", body.get("autopilot_url", "")),
             consensus=_text("status.consensus", body.get("consensus", "")),
+            offsets=_text("status.offsets", body.get("offsets", "")),
         )
 
 
@@ -992,6 +1001,91 @@ class ConsensusPlan:
         )
 
 
+# --- streamed setpoint offsets (an online learner's per-step actions) -----------------------
+
+MAX_OFFSET_M = 50.0  # what the wire accepts; the vehicle's plan and limits are tighter
+MAX_OFFSET_STALE_S = 2.0
+
+
+@dataclass(frozen=True)
+class OffsetStreamPlan:
+    """START_OFFSETS: a hovering vehicle flies its hover point (the anchor, fixed when the
+    command is accepted) plus the latest ``SetpointOffset`` on its offset key. An offset more
+    than ``max_offset_m`` from the anchor is rejected; with no valid offset for
+    ``stale_after_s`` the stream ends and the vehicle hovers where it is."""
+
+    stream_id: str
+    max_offset_m: float = 3.0
+    stale_after_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        _string("offsets.stream_id", self.stream_id)
+        _finite("offsets.max_offset_m", self.max_offset_m, 0.01, MAX_OFFSET_M)
+        _finite("offsets.stale_after_s", self.stale_after_s, 0.02, MAX_OFFSET_STALE_S)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "stream_id": self.stream_id,
+            "max_offset_m": self.max_offset_m,
+            "stale_after_s": self.stale_after_s,
+        }
+
+    @classmethod
+    def from_json(cls, body: object) -> OffsetStreamPlan:
+        if not isinstance(body, dict):
+            raise MessageError("offsets", "must be a JSON object")
+        _require(body, "offsets", ("stream_id", "max_offset_m", "stale_after_s"))
+        return cls(
+            _string("offsets.stream_id", body["stream_id"]),
+            _finite("offsets.max_offset_m", body["max_offset_m"]),
+            _finite("offsets.stale_after_s", body["stale_after_s"]),
+        )
+
+
+_OFFSET = struct.Struct("<Id3d3d3d")
+
+
+@dataclass(frozen=True)
+class SetpointOffset:
+    """One step of a streamed setpoint, NED: the position offset from the stream's anchor with
+    its velocity and acceleration feed-forward. ``seq`` grows by one per step (older or repeated
+    ones are dropped); ``sent_unix_s`` is when the ground station sent it."""
+
+    seq: int
+    sent_unix_s: float
+    offset_ned_m: Vector3
+    velocity_ned_m_s: Vector3
+    acceleration_ned_m_s2: Vector3
+
+    def encode(self) -> bytes:
+        return _frame(
+            MessageType.OFFSET,
+            _OFFSET.pack(
+                self.seq & 0xFFFFFFFF,
+                self.sent_unix_s,
+                *self.offset_ned_m,
+                *self.velocity_ned_m_s,
+                *self.acceleration_ned_m_s2,
+            ),
+        )
+
+    @classmethod
+    def decode(cls, payload: bytes) -> SetpointOffset:
+        """Checks the layout and that every number is finite and within the wire's bounds;
+        the vehicle checks its own limits (``vehicle.offset_stream``)."""
+        body = _expect(payload, MessageType.OFFSET)
+        if len(body) != _OFFSET.size:
+            raise MessageError("offset", f"body must be {_OFFSET.size} bytes, got {len(body)}")
+        v = _OFFSET.unpack(body)
+        _finite("offset.sent_unix_s", v[1], 0.0)
+        vectors = {"offset_ned_m": v[2:5], "velocity_ned_m_s": v[5:8]}
+        vectors["acceleration_ned_m_s2"] = v[8:11]
+        for name, values in vectors.items():
+            for i, value in enumerate(values):
+                _finite(f"offset.{name}[{i}]", value, -MAX_OFFSET_M, MAX_OFFSET_M)
+        return cls(v[0], v[1], v[2:5], v[5:8], v[8:11])
+
+
 # --- commands ------------------------------------------------------------------------------
 
 
@@ -1001,7 +1095,8 @@ class Command:
 
     ``altitude_m`` (TAKEOFF, above the take-off point), ``trajectory`` (LOAD_TRAJECTORY),
     ``trajectory_id`` and ``start_unix_s`` (START_TRAJECTORY: when t = 0 of the trajectory is,
-    in Unix time, so several vehicles start together), ``consensus`` (START_CONSENSUS).
+    in Unix time, so several vehicles start together), ``consensus`` (START_CONSENSUS),
+    ``offsets`` (START_OFFSETS).
     """
 
     kind: CommandKind
@@ -1010,8 +1105,13 @@ class Command:
     trajectory_id: str | None = None
     start_unix_s: float | None = None
     consensus: ConsensusPlan | None = None
+    offsets: OffsetStreamPlan | None = None
 
     def __post_init__(self) -> None:
+        if self.kind == CommandKind.START_OFFSETS and not isinstance(
+            self.offsets, OffsetStreamPlan
+        ):
+            raise MessageError("command.offsets", "missing")
         if self.kind == CommandKind.START_CONSENSUS and not isinstance(
             self.consensus, ConsensusPlan
         ):
@@ -1036,6 +1136,8 @@ class Command:
             body["start_unix_s"] = self.start_unix_s
         if self.consensus is not None:
             body["consensus"] = self.consensus.to_json()
+        if self.offsets is not None:
+            body["offsets"] = self.offsets.to_json()
         return _frame(MessageType.COMMAND, json.dumps(body, allow_nan=False).encode())
 
     @classmethod
@@ -1056,6 +1158,11 @@ class Command:
             if "consensus" not in body:
                 raise MessageError("command.consensus", "missing")
             consensus = ConsensusPlan.from_json(body["consensus"])
+        offsets = None
+        if kind == CommandKind.START_OFFSETS:
+            if "offsets" not in body:
+                raise MessageError("command.offsets", "missing")
+            offsets = OffsetStreamPlan.from_json(body["offsets"])
         altitude = body.get("altitude_m")
         start = body.get("start_unix_s")
         trajectory_id = body.get("trajectory_id")
@@ -1068,4 +1175,5 @@ class Command:
             else _string("command.trajectory_id", trajectory_id),
             start_unix_s=None if start is None else _finite("command.start_unix_s", start),
             consensus=consensus,
+            offsets=offsets,
         )

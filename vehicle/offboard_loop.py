@@ -31,11 +31,13 @@ from vehicle.interface import (
     ConsensusPlan,
     Keys,
     MessageError,
+    OffsetStreamPlan,
     Status,
     Telemetry,
     Trajectory,
     VehicleMode,
 )
+from vehicle.offset_stream import OffsetStream
 from vehicle.safety import (
     AttitudeGains,
     Limits,
@@ -114,6 +116,10 @@ class VehicleNode:
         # Set while self.active flies a consensus slot (its trajectory is the follower's).
         self.consensus: ConsensusFollower | None = None
         self.consensus_state = ""
+        # Set while the vehicle flies streamed offsets (mode TRACKING, no active trajectory).
+        self.offsets: OffsetStream | None = None
+        self.offsets_state = ""
+        self._offsets_counted: dict[str, int] = {}
         self.counters = {
             "rejected_inputs": 0,
             "clamped_setpoints": 0,
@@ -349,6 +355,7 @@ class VehicleNode:
             task.add_done_callback(self._tasks.discard)
 
         self._supervise_consensus(now)
+        self._supervise_offsets(now)
         if self.mode == VehicleMode.TRACKING and self.active is not None:
             t = time.time() - self.active.start_unix_s
             if t > self.active.trajectory.duration_s:
@@ -396,6 +403,8 @@ class VehicleNode:
             if self.consensus is not None and self.active.trajectory is self.consensus.trajectory:
                 acceleration = acceleration + self._consensus_term()
             return Setpoint(sample.position_ned_m, sample.velocity_ned_m_s, acceleration, yaw)
+        if self.mode == VehicleMode.TRACKING and self.offsets is not None:
+            return self.offsets.setpoint()
         if self.mode in (VehicleMode.HOVER, VehicleMode.HOLD) and np.all(
             np.isfinite(self.hold_point)
         ):
@@ -548,6 +557,9 @@ class VehicleNode:
         if kind == CommandKind.START_CONSENSUS:
             assert command.consensus is not None
             return await self._start_consensus(command.consensus)
+        if kind == CommandKind.START_OFFSETS:
+            assert command.offsets is not None
+            return self._start_offsets(command.offsets)
         if kind == CommandKind.START_TRAJECTORY:
             assert command.trajectory_id is not None and command.start_unix_s is not None
             trajectory = self.trajectories.get(command.trajectory_id)
@@ -639,6 +651,7 @@ class VehicleNode:
             autopilot_connected=self.autopilot.state.connected,
             autopilot_url=self.config.autopilot_url,
             consensus=self.consensus_state,
+            offsets=self.offsets_state,
         )
 
     # --- consensus (a follower of seed section 7.2; the law is vehicle/consensus.py) ---------
@@ -750,6 +763,78 @@ class VehicleNode:
         self.consensus_state = f"holding: {decision.reason}"
         self._end_consensus()
         self._set_mode(VehicleMode.HOVER, f"consensus: {decision.reason}")
+
+    # --- streamed offsets (an online learner's actions; vehicle/offset_stream.py) -------------
+
+    def _start_offsets(self, plan: OffsetStreamPlan) -> str:
+        """Fly the hover point plus the offsets streamed on this vehicle's offset key."""
+        if self.mode != VehicleMode.HOVER or not self.autopilot.offboard_active:
+            return f"start_offsets needs the vehicle hovering in offboard, it is {self.mode.name}"
+        if not np.all(np.isfinite(self.hold_point)):
+            return "start_offsets needs a hover point"
+        self._end_offsets()
+        stream = OffsetStream(
+            plan, self.hold_point, self.hold_yaw, self.config.limits, time.monotonic()
+        )
+
+        def on_sample(sample: object) -> None:  # Zenoh's thread: decode, check, record, return
+            payload = getattr(sample, "payload", None)
+            stream.receive(payload.to_bytes() if payload is not None else b"", time.monotonic())
+
+        self.offsets = stream
+        self._offsets_counted = {}
+        self.bridge.follow_offsets(on_sample)
+        self.offsets_state = f"streaming {plan.stream_id}"
+        self._set_mode(VehicleMode.TRACKING, f"streaming offsets {plan.stream_id}")
+        return ""
+
+    def _end_offsets(self) -> None:
+        if self.offsets is not None:
+            self.bridge.follow_offsets(None)
+            self._count_offsets(self.offsets)
+            self.offsets = None
+
+    def _count_offsets(self, stream: OffsetStream) -> None:
+        """Add what the stream counted since the last look to the status counters (totals
+        over every stream); a rejected offset is rejected input like any other bad message."""
+        for name, value in (
+            ("offsets_accepted", stream.accepted),
+            ("offsets_rejected", stream.rejected),
+            ("offsets_late", stream.dropped_old),
+        ):
+            new = value - self._offsets_counted.get(name, 0)
+            if new:
+                self._offsets_counted[name] = value
+                self.counters[name] = self.counters.get(name, 0) + new
+                if name == "offsets_rejected":
+                    # Not for the others: they change every step, and status is not telemetry.
+                    self.counters["rejected_inputs"] += new
+                    self._status_dirty = True
+
+    def _supervise_offsets(self, now: float) -> None:
+        stream = self.offsets
+        if stream is None:
+            return
+        if self.mode != VehicleMode.TRACKING or self.active is not None:
+            # Another command (hold, land, a trajectory) or a failsafe took over.
+            self._end_offsets()
+            self.offsets_state = f"ended: {stream.describe()}"
+            self._status_dirty = True
+            return
+        self._count_offsets(stream)
+        if stream.rejected:
+            self.offsets_state = f"streaming {stream.describe()}"
+        if stream.stale(now):
+            silent = stream.silent_for(now)
+            self.counters["offset_streams_stale"] = self.counters.get("offset_streams_stale", 0) + 1
+            self._end_offsets()
+            self.offsets_state = f"stale: {stream.describe()}"
+            self._hold_here()
+            self._set_mode(
+                VehicleMode.HOVER,
+                f"offset stream {stream.plan.stream_id} stale: no valid offset for {silent:.2f} s "
+                f"(stale_after_s {stream.plan.stale_after_s}); hovering in place",
+            )
 
 
 def _yaw(q: tuple[float, float, float, float]) -> float:

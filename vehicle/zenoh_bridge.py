@@ -73,6 +73,7 @@ class VehicleBridge:
         self.keys = keys
         self.watch = GroundStationWatch()
         self._neighbours: list[zenoh.Subscriber[None]] = []
+        self._offsets: zenoh.Subscriber[None] | None = None
         self._session = zenoh.open(settings.build())
         try:
             self._telemetry = self._session.declare_publisher(
@@ -103,6 +104,7 @@ class VehicleBridge:
         if self._session.is_closed():
             return
         self.follow_telemetry([], None)
+        self.follow_offsets(None)
         for entity in (
             self._token,
             self._gs_alive,
@@ -151,6 +153,18 @@ class VehicleBridge:
         for vehicle_id in vehicle_ids:
             self._neighbours.append(
                 self._session.declare_subscriber(self.keys.telemetry(vehicle_id), on_sample)
+            )
+
+    def follow_offsets(self, on_sample: Callable[[zenoh.Sample], None] | None) -> None:
+        """Subscribe to this vehicle's offset key (replacing any earlier subscription; None
+        ends it); ``on_sample`` runs on Zenoh's threads and must return at once."""
+        if self._offsets is not None:
+            with contextlib.suppress(Exception):
+                self._offsets.undeclare()
+            self._offsets = None
+        if on_sample is not None:
+            self._offsets = self._session.declare_subscriber(
+                self.keys.offset(self.vehicle_id), on_sample
             )
 
     def poll_commands(self, limit: int = 16) -> list[zenoh.Query]:

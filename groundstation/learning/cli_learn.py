@@ -71,6 +71,20 @@ def add_learn_parser(subparsers: Any) -> None:
         default=None,
         help="length of the saved trajectory (one period)",
     )
+    lspi.add_argument(
+        "--online",
+        action="store_true",
+        help="learn through the running stack instead: sim_link and a vehicle process of "
+        "their own, the learner streaming one setpoint offset per step to the hovering vehicle "
+        "at the vehicle's real rate (--step-s defaults to 0.02 s, 50 Hz)",
+    )
+    lspi.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --online: where the processes' logs go (default: a new temporary folder)",
+    )
     lspi.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
     lspi.set_defaults(handler=run_learn_lspi)
 
@@ -112,7 +126,33 @@ def _progress(description: str, total: int, enabled: bool) -> Any:
     )
 
 
+ONLINE_STEP_S = 0.02  # the vehicle's offboard rate, 50 Hz (the seed learned at 50 Hz)
+
+
 def run_learn_lspi(args: argparse.Namespace) -> int:
+    if getattr(args, "online", False):
+        if args.save_trajectory is not None:
+            print(
+                "loadlift learn lspi: error: --save-trajectory replays the policy on the "
+                "in-process plant; drop --online to use it",
+                file=sys.stderr,
+            )
+            return 2
+        from groundstation.learning.online import OnlineError, OnlineStack
+
+        try:
+            with OnlineStack(args.logs) as stack:
+                return _learn_lspi(args, stack)
+        except OnlineError as failure:
+            print(f"loadlift learn lspi --online: {failure}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("loadlift learn lspi --online: interrupted", file=sys.stderr)
+            return 130
+    return _learn_lspi(args, None)
+
+
+def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
     import numpy as np
     from rich.console import Console
 
@@ -133,13 +173,34 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
             overrides["gamma"] = args.gamma
         if args.step_s is not None:
             overrides["step_s"] = args.step_s
+        elif stack is not None:
+            overrides["step_s"] = ONLINE_STEP_S
         config = AgentConfig(**overrides)
         agent = LoadTrackingAgent(config, seed=args.seed)
     except ValueError as failure:
         print(f"loadlift learn lspi: error: {failure}", file=sys.stderr)
         return 2
-    environment = PlantEnvironment(step_s=config.step_s, hover_ned_m=HOVER_NED_M)
-    center = (HOVER_NED_M[0], HOVER_NED_M[1], HOVER_NED_M[2] + environment.cable_length_m)
+    environment: Any
+    if stack is None:
+        environment = PlantEnvironment(step_s=config.step_s, hover_ned_m=HOVER_NED_M)
+        hover = HOVER_NED_M
+    else:
+        from groundstation.learning.online import VEHICLE_ID, StackEnvironment
+        from sim_link.physics.params import REFERENCE_SLUNG_LOAD
+
+        console_status = Console(stderr=True)
+        console_status.print(f"online: starting sim_link and vehicle {VEHICLE_ID} ({stack.logs})")
+        stack.take_off()
+        environment = StackEnvironment(
+            stack.link,
+            VEHICLE_ID,
+            config.step_s,
+            REFERENCE_SLUNG_LOAD.cable_length_m,
+            check_alive=stack.check_children,
+        )
+        hover = environment.prepare()
+    # The load's reference is centred under the hover point.
+    center = (hover[0], hover[1], hover[2] + environment.cable_length_m)
     reference = make_reference(args.reference, center)
 
     console = Console(stderr=True)
@@ -158,6 +219,9 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         except ValueError as failure:  # the plant left the learnable region (non-finite)
             print(f"loadlift learn lspi: learning failed: {failure}", file=sys.stderr)
             return 1
+        finally:
+            if stack is not None:
+                environment.stop()
     wall_s = time.perf_counter() - started
 
     learner_ms = log.learner_step_s * 1e3
@@ -178,9 +242,12 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         "improvements": agent.learners[0].improvements,
         "final_epsilon": round(agent.learners[0].exploration_probability(), 6),
         "wall_s": round(wall_s, 2),
+        "online": stack is not None,
         "learning_curve_rms_m": [round(float(v), 4) for v in curve_rms],
         "learning_curve_window_steps": window,
     }
+    if stack is not None:
+        summary.update(_online_summary(environment, stack, steps, wall_s))
     if args.save_policy is not None:
         try:
             policy_files = _save_policy(args.save_policy, agent, args.reference)
@@ -227,6 +294,29 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         summary["plot"] = str(args.plot)
     _print(summary, args.json)
     return 0
+
+
+def _online_summary(environment: Any, stack: Any, steps: int, wall_s: float) -> dict[str, Any]:
+    """What the live run adds: its real rate, missed ticks, and the vehicle's own counts of
+    the offsets it took and refused during this run."""
+    from groundstation.learning.online import VEHICLE_ID
+
+    status = stack.link.status(VEHICLE_ID)
+    totals = status.counters if status is not None else {}
+    before = environment.counters_at_start
+    counters = {name: totals.get(name, 0) - before.get(name, 0) for name in totals}
+    return {
+        "rate_hz": round(steps / wall_s, 2) if wall_s > 0 else None,
+        "late_steps": environment.late_steps,
+        "repeated_telemetry_samples": environment.repeated_samples,
+        "hover_ned_m": [round(v, 3) for v in environment.hover_ned_m],
+        "vehicle_offsets_accepted": counters.get("offsets_accepted", 0),
+        "vehicle_offsets_rejected": counters.get("offsets_rejected", 0),
+        "vehicle_offsets_late": counters.get("offsets_late", 0),
+        "vehicle_mode_after": status.mode.name if status is not None else None,
+        "vehicle_offsets_state": status.offsets if status is not None else "",
+        "logs": str(stack.logs),
+    }
 
 
 def resimulated_deviation_m(trajectory: Any) -> float:

@@ -30,8 +30,10 @@ from vehicle.interface import (
     Keys,
     MessageError,
     MessageType,
+    OffsetStreamPlan,
     PolynomialTrajectory,
     SampledTrajectory,
+    SetpointOffset,
     Status,
     Telemetry,
     VehicleMode,
@@ -125,6 +127,8 @@ def command_of(kind: CommandKind) -> Command:
             reference_sampled(), 1.7e9 + 3.0,
         )  # fmt: skip
         return Command(kind, consensus=plan)
+    if kind == CommandKind.START_OFFSETS:
+        return Command(kind, offsets=OffsetStreamPlan("lspi", 2.0, 0.2))
     return Command(kind)
 
 
@@ -409,6 +413,7 @@ DECODERS = [
     Command.decode,
     CommandReply.decode,
     Heartbeat.decode,
+    SetpointOffset.decode,
     message_type,
 ]
 
@@ -431,7 +436,7 @@ def test_wrong_schema_version(decode: Any, version: int) -> None:
 
 
 @pytest.mark.parametrize("decode", DECODERS)
-@pytest.mark.parametrize("kind", [0, 6, 99, 255])
+@pytest.mark.parametrize("kind", [0, 7, 99, 255])
 def test_unknown_message_type(decode: Any, kind: int) -> None:
     error = reject("header.type", decode, frame(kind, b"{}"))
     assert str(kind) in error.rule
