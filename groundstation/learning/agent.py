@@ -76,6 +76,7 @@ class AgentConfig:
     initial_error_gain_1_s: float = 1.0  # k_e
     initial_speed_gain_1_s: float = 5.0  # k_a
     initial_feedforward: float = 0.0  # k_r: h_0 also follows this fraction of r'
+    initial_acceleration_feedforward: float = 0.0  # k_rr: and adds this fraction of r''
     initial_curvature: float = 0.2  # kappa
     c_action: float = 0.01  # c1, per m/s^2
     c_error: float = 1.0  # c2, per m^2
@@ -246,8 +247,10 @@ class LoadTrackingAgent:
 
 def initial_theta(config: AgentConfig, basis: QuadraticBasis) -> np.ndarray:
     """theta_0 of the LQ-coupled features for Q_0(s, u) = -kappa (u_bar - u_bar_0(s))^2 up to
-    terms without u, so h_0 = u_0 = k_a (k_e e_L - v_sp): steer the velocity setpoint towards
-    the load's error. Policy iteration on a linear-quadratic problem needs a stabilizing first
+    terms without u, so h_0 = u_0 = k_a (k_e e_L + k_r r' - v_sp) + k_rr r'': steer the velocity
+    setpoint towards the load's error (k_r = k_rr = 0 by default; with both 1, h_0 also flies
+    the reference's velocity and, since u is the setpoint's rate, its acceleration).
+    Policy iteration on a linear-quadratic problem needs a stabilizing first
     policy (from a destabilizing one the exploration data run off to where the quadratic
     Q-function no longer fits and the iteration never recovers); this one knows nothing of the
     swing, the reference's motion or the vehicle's lag: those are what is learnt."""
@@ -276,6 +279,10 @@ def initial_theta(config: AgentConfig, basis: QuadraticBasis) -> np.ndarray:
     # k_r r' on the reference velocity (index 1 + 4).
     theta[linear + 1 + 4] = (
         2.0 * kappa * c.initial_speed_gain_1_s * c.initial_feedforward * c.state_scales[4]
+    ) * scale_to_bar
+    # k_rr r'' on the reference acceleration (index 1 + 5).
+    theta[linear + 1 + 5] = (
+        2.0 * kappa * c.initial_acceleration_feedforward * c.state_scales[5]
     ) * scale_to_bar
     theta[linear + coupling[1]] = -kappa / 2.0
     return theta

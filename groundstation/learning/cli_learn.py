@@ -48,6 +48,30 @@ def add_learn_parser(subparsers: Any) -> None:
     )
     lspi.add_argument("--k-theta", type=int, default=7, help="policy improvement interval")
     lspi.add_argument(
+        "--beta", type=float, default=None, help="beta_Gamma, the prior's weight (AgentConfig: 1)"
+    )
+    lspi.add_argument(
+        "--epsilon",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("INITIAL", "DECAY", "FLOOR"),
+        help="exploration max(FLOOR, INITIAL * DECAY^k) (AgentConfig: 1 0.995 0.05)",
+    )
+    lspi.add_argument(
+        "--max-acceleration",
+        type=float,
+        default=None,
+        help="action bounds +- this, m/s^2 (AgentConfig: 2)",
+    )
+    lspi.add_argument(
+        "--h0-feedforward",
+        type=float,
+        default=None,
+        help="the first policy also flies this fraction of the load reference's velocity and "
+        "acceleration (AgentConfig: 0, a naive h_0 that only steers towards the error)",
+    )
+    lspi.add_argument(
         "--step-s",
         type=float,
         default=None,
@@ -162,6 +186,7 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         PlantEnvironment,
         run_agent,
     )
+    from groundstation.learning.lspi import EpsilonDecay
     from groundstation.learning.references import make_reference
 
     steps = args.steps if args.steps is not None else DEFAULT_STEPS[args.reference]
@@ -171,6 +196,15 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         overrides: dict[str, Any] = {"k_theta": args.k_theta}
         if args.gamma is not None:
             overrides["gamma"] = args.gamma
+        if getattr(args, "beta", None) is not None:
+            overrides["beta"] = args.beta
+        if getattr(args, "epsilon", None) is not None:
+            overrides["epsilon"] = EpsilonDecay(*args.epsilon)
+        if getattr(args, "max_acceleration", None) is not None:
+            overrides["max_acceleration_m_s2"] = args.max_acceleration
+        if getattr(args, "h0_feedforward", None) is not None:
+            overrides["initial_feedforward"] = args.h0_feedforward
+            overrides["initial_acceleration_feedforward"] = args.h0_feedforward
         if args.step_s is not None:
             overrides["step_s"] = args.step_s
         elif stack is not None:
@@ -233,6 +267,10 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         "steps": steps,
         "seed": args.seed,
         "step_s": config.step_s,
+        "beta": config.beta,
+        "epsilon": [config.epsilon.initial, config.epsilon.decay, config.epsilon.floor],
+        "max_acceleration_m_s2": config.max_acceleration_m_s2,
+        "h0_feedforward": [config.initial_feedforward, config.initial_acceleration_feedforward],
         "load_rms_error_m": round(log.load_rms_error_m(), 4),
         "load_peak_error_m": round(log.load_peak_error_m(), 4),
         "learner_step_ms": round(float(np.mean(learner_ms)), 4),
@@ -246,7 +284,16 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         "learning_curve_rms_m": [round(float(v), 4) for v in curve_rms],
         "learning_curve_window_steps": window,
     }
-    if stack is not None:
+    if stack is None:
+        # The learnt greedy policy alone, from hover: one period to settle, then as long as
+        # the learning's last 20 % -- what learning left, without the exploration in that tail.
+        measured = len(log.t_s[log.tail()])
+        settle = round(reference.period_s / config.step_s)
+        greedy = run_agent(environment, reference, agent, settle + measured, learn=False)
+        fraction = measured / (settle + measured)
+        summary["greedy_load_rms_error_m"] = round(greedy.load_rms_error_m(fraction), 4)
+        summary["greedy_load_peak_error_m"] = round(greedy.load_peak_error_m(fraction), 4)
+    else:
         summary.update(_online_summary(environment, stack, steps, wall_s))
     if args.save_policy is not None:
         try:
