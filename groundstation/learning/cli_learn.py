@@ -222,16 +222,21 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         from groundstation.learning.online import VEHICLE_ID, StackEnvironment
         from sim_link.physics.params import REFERENCE_SLUNG_LOAD
 
-        console_status = Console(stderr=True)
-        console_status.print(f"online: starting sim_link and vehicle {VEHICLE_ID} ({stack.logs})")
-        stack.take_off()
-        environment = StackEnvironment(
-            stack.link,
-            VEHICLE_ID,
-            config.step_s,
-            REFERENCE_SLUNG_LOAD.cable_length_m,
-            check_alive=stack.check_children,
+        try:
+            environment = StackEnvironment(
+                stack.link,
+                VEHICLE_ID,
+                config.step_s,
+                REFERENCE_SLUNG_LOAD.cable_length_m,
+                check_alive=stack.check_children,
+            )
+        except ValueError as failure:
+            print(f"loadlift learn lspi --online: error: {failure}", file=sys.stderr)
+            return 2
+        Console(stderr=True).print(
+            f"online: sim_link and vehicle {VEHICLE_ID} started, taking off (logs: {stack.logs})"
         )
+        stack.take_off()
         hover = environment.prepare()
     # The load's reference is centred under the hover point.
     center = (hover[0], hover[1], hover[2] + environment.cable_length_m)
