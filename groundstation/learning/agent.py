@@ -68,16 +68,24 @@ class AgentConfig:
     degree: int = 2  # Chebyshev degree in the action
     gamma: float = 0.95
     k_theta: int = 7
-    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(1.0, 0.995, 0.05))
+    # Exploration: the improvement needs it (it is what identifies Q's dependence on u), the
+    # tracking pays for it; 0.3 decaying by 1 % a step is spent by about step 300 of the
+    # line's 800 (README, "Why"), the small floor keeps long runs from drifting.
+    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(0.3, 0.99, 0.005))
     beta: float = 1.0
     forgetting: float = 1.0
     # h_0 (see initial_theta): u_0 = k_a (k_e e_L - v_sp), and the curvature kappa of
     # Q_0 = -kappa (u_bar - u_bar_0)^2 that encodes it.
     initial_error_gain_1_s: float = 1.0  # k_e
     initial_speed_gain_1_s: float = 5.0  # k_a
-    initial_feedforward: float = 0.0  # k_r: h_0 also follows this fraction of r'
-    initial_acceleration_feedforward: float = 0.0  # k_rr: and adds this fraction of r''
+    # h_0 also flies the reference's velocity and acceleration (k_r, k_rr): the kinematics of
+    # the action, no model of the vehicle or the load (0, 0: steer towards the error only).
+    initial_feedforward: float = 1.0  # k_r: h_0 also follows this fraction of r'
+    initial_acceleration_feedforward: float = 1.0  # k_rr: and adds this fraction of r''
     initial_curvature: float = 0.2  # kappa
+    # Keep only the Q-function terms even in (state, action): the plant and the reward look
+    # the same mirrored along the axis (QuadraticBasis.symmetric_coupling).
+    symmetric_basis: bool = True
     c_action: float = 0.01  # c1, per m/s^2
     c_error: float = 1.0  # c2, per m^2
     c_angle: float = 0.05  # c3, per rad^2
@@ -225,7 +233,7 @@ class LoadTrackingAgent:
         c = self.config
         self.basis = QuadraticBasis(c.state_scales)
         seeds = np.random.SeedSequence(seed).spawn(len(AXES))
-        coupling = self.basis.lq_coupling(c.degree)
+        coupling = agent_coupling(c, self.basis)
         theta0 = initial_theta(c, self.basis)
         self.learners = [
             LSPI(
@@ -256,36 +264,36 @@ def initial_theta(config: AgentConfig, basis: QuadraticBasis) -> np.ndarray:
     swing, the reference's motion or the vehicle's lag: those are what is learnt."""
     c = config
     kappa = c.initial_curvature
-    coupling = basis.lq_coupling(c.degree)
-    theta = np.zeros(sum(coupling))
+    coupling = agent_coupling(c, basis)
+    # Where each psi_j's state functions sit in theta, and which they are.
+    chosen = [list(range(m)) if isinstance(m, int) else list(m) for m in coupling]
+    offsets = np.concatenate([[0], np.cumsum([len(f) for f in chosen])]).astype(int)
+    theta = np.zeros(int(offsets[-1]))
     if kappa == 0.0:
         return theta
+
+    def at(j: int, function: int) -> int:
+        return int(offsets[j]) + chosen[j].index(function)
+
     # -kappa u_bar^2 = -kappa (psi_2 + 1) / 2; 2 kappa u_bar u_bar_0(s) on the psi_1 block,
-    # whose functions are [1, s_1, ..., s_dim] with s_i = x_i / scale_i.
-    linear = coupling[0]
+    # whose functions include s_i = x_i / scale_i (state function 1 + i).
     scale_to_bar = 1.0 / c.max_acceleration_m_s2
-    e_index, v_index = 1 + 0, 1 + 6
-    theta[linear + e_index] = (
-        2.0
-        * kappa
-        * c.initial_speed_gain_1_s
-        * c.initial_error_gain_1_s
-        * c.state_scales[0]
-        * scale_to_bar
-    )
-    theta[linear + v_index] = (
-        -2.0 * kappa * c.initial_speed_gain_1_s * c.state_scales[6] * scale_to_bar
-    )
-    # k_r r' on the reference velocity (index 1 + 4).
-    theta[linear + 1 + 4] = (
-        2.0 * kappa * c.initial_speed_gain_1_s * c.initial_feedforward * c.state_scales[4]
-    ) * scale_to_bar
-    # k_rr r'' on the reference acceleration (index 1 + 5).
-    theta[linear + 1 + 5] = (
-        2.0 * kappa * c.initial_acceleration_feedforward * c.state_scales[5]
-    ) * scale_to_bar
-    theta[linear + coupling[1]] = -kappa / 2.0
+    gains = {
+        0: c.initial_speed_gain_1_s * c.initial_error_gain_1_s,  # e_L
+        4: c.initial_speed_gain_1_s * c.initial_feedforward,  # k_r r'
+        5: c.initial_acceleration_feedforward,  # k_rr r''
+        6: -c.initial_speed_gain_1_s,  # v_sp
+    }
+    for i, gain in gains.items():
+        theta[at(1, 1 + i)] = 2.0 * kappa * gain * c.state_scales[i] * scale_to_bar
+    theta[at(2, 0)] = -kappa / 2.0
     return theta
+
+
+def agent_coupling(config: AgentConfig, basis: QuadraticBasis) -> tuple[int | tuple[int, ...], ...]:
+    if config.symmetric_basis:
+        return basis.symmetric_coupling(config.degree)
+    return basis.lq_coupling(config.degree)
 
 
 @dataclass

@@ -56,7 +56,7 @@ def add_learn_parser(subparsers: Any) -> None:
         nargs=3,
         default=None,
         metavar=("INITIAL", "DECAY", "FLOOR"),
-        help="exploration max(FLOOR, INITIAL * DECAY^k) (AgentConfig: 1 0.995 0.05)",
+        help="exploration max(FLOOR, INITIAL * DECAY^k) (AgentConfig: 0.3 0.99 0.005)",
     )
     lspi.add_argument(
         "--max-acceleration",
@@ -69,7 +69,15 @@ def add_learn_parser(subparsers: Any) -> None:
         type=float,
         default=None,
         help="the first policy also flies this fraction of the load reference's velocity and "
-        "acceleration (AgentConfig: 0, a naive h_0 that only steers towards the error)",
+        "acceleration (AgentConfig: 1; 0 is a naive h_0 that only steers towards the error)",
+    )
+    lspi.add_argument(
+        "--basis",
+        choices=["symmetric", "lq"],
+        default=None,
+        help="Q-function terms: those of a linear-quadratic Q even in (state, action) "
+        "(AgentConfig: symmetric; the plant and reward mirror onto themselves), or all of "
+        "them (lq)",
     )
     lspi.add_argument(
         "--step-s",
@@ -202,6 +210,8 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
             overrides["epsilon"] = EpsilonDecay(*args.epsilon)
         if getattr(args, "max_acceleration", None) is not None:
             overrides["max_acceleration_m_s2"] = args.max_acceleration
+        if getattr(args, "basis", None) is not None:
+            overrides["symmetric_basis"] = args.basis == "symmetric"
         if getattr(args, "h0_feedforward", None) is not None:
             overrides["initial_feedforward"] = args.h0_feedforward
             overrides["initial_acceleration_feedforward"] = args.h0_feedforward
@@ -276,6 +286,7 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         "epsilon": [config.epsilon.initial, config.epsilon.decay, config.epsilon.floor],
         "max_acceleration_m_s2": config.max_acceleration_m_s2,
         "h0_feedforward": [config.initial_feedforward, config.initial_acceleration_feedforward],
+        "basis": "symmetric" if config.symmetric_basis else "lq",
         "load_rms_error_m": round(log.load_rms_error_m(), 4),
         "load_peak_error_m": round(log.load_peak_error_m(), 4),
         "learner_step_ms": round(float(np.mean(learner_ms)), 4),

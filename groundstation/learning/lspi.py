@@ -5,11 +5,13 @@ The Q-function is linear in its parameters, ``Q(x, u) = phi(x, u)^T theta``, wit
 ``phi(x, u) = state_basis(x) (x) psi(u_bar)``: the product of the caller's state basis functions
 and the Chebyshev polynomials of the first kind ``psi_0..psi_degree`` (6.2) of the action scaled
 to ``u_bar = -1 + 2 (u - u_low) / (u_high - u_low)`` in [-1, 1]. ``coupling`` (optional) keeps,
-for each psi_j, only the first ``coupling[j]`` state functions: with ``QuadraticBasis``
-(``[1, s, s s^T]``) and ``QuadraticBasis.lq_coupling`` the features are exactly those of a
-linear-quadratic Q-function, about a third of the full product. For each state Q is a
-Chebyshev series in the action, so the greedy action is found exactly: the maximum over the
-interval is at an end point or at a real root of the derivative inside it.
+for each psi_j, only some state functions: the first ``coupling[j]`` (an int) or those at the
+indices ``coupling[j]`` (a sequence). With ``QuadraticBasis`` (``[1, s, s s^T]``) and
+``QuadraticBasis.lq_coupling`` the features are exactly those of a linear-quadratic Q-function,
+about a third of the full product; ``QuadraticBasis.symmetric_coupling`` keeps of those only
+the ones even in (s, u), for problems that look the same mirrored (Q(-s, -u) = Q(s, u)).
+For each state Q is a Chebyshev series in the action, so the greedy action is found exactly:
+the maximum over the interval is at an end point or at a real root of the derivative inside it.
 
 Learning (Algorithm 1): ``act(x)`` returns, with probability ``epsilon_k`` (``EpsilonDecay``:
 ``max(floor, initial * decay^k)``), a uniform random action, else the greedy one; and
@@ -99,7 +101,7 @@ class LSPI:
         forgetting: float = 1.0,
         seed: int | None = None,
         n_state_features: int | None = None,
-        coupling: tuple[int, ...] | None = None,
+        coupling: tuple[int | tuple[int, ...], ...] | None = None,
         initial_theta: np.ndarray | None = None,
     ) -> None:
         low, high = (float(action_bounds[0]), float(action_bounds[1]))
@@ -135,16 +137,9 @@ class LSPI:
         self.n_state_features = int(n_state_features)
         if coupling is None:
             coupling = (self.n_state_features,) * (degree + 1)
-        coupling = tuple(int(m) for m in coupling)
-        if len(coupling) != degree + 1 or not all(
-            1 <= m <= self.n_state_features for m in coupling
-        ):
-            raise ValueError(
-                f"coupling must give, for each of psi_0..psi_{degree}, a count in "
-                f"[1, {self.n_state_features}], got {coupling}"
-            )
-        self.coupling = coupling
-        self._offsets = np.concatenate([[0], np.cumsum(coupling)]).astype(int)
+        self.coupling, self._selections = _selections(coupling, degree, self.n_state_features)
+        sizes = [m if isinstance(m, int) else len(m) for m in self.coupling]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         n = self.n_features
         if initial_theta is None:
             self.theta = np.zeros(n)
@@ -225,13 +220,13 @@ class LSPI:
         return psi
 
     def features(self, x: np.ndarray, u: float, out: np.ndarray | None = None) -> np.ndarray:
-        """phi(x, u): for each psi_j, the first coupling[j] state functions times psi_j."""
+        """phi(x, u): for each psi_j, the state functions coupling[j] keeps, times psi_j."""
         state = self._state_features(x)
         psi = self.chebyshev(self.scaled_action(float(u)))
         out = np.empty(self.n_features) if out is None else out
         offsets = self._offsets
-        for j, m in enumerate(self.coupling):
-            np.multiply(state[:m], psi[j], out=out[offsets[j] : offsets[j + 1]])
+        for j, selection in enumerate(self._selections):
+            np.multiply(state[selection], psi[j], out=out[offsets[j] : offsets[j + 1]])
         return out
 
     def q_value(self, x: np.ndarray, u: float) -> float:
@@ -243,8 +238,8 @@ class LSPI:
         offsets = self._offsets
         return np.array(
             [
-                state[:m] @ self.theta[offsets[j] : offsets[j + 1]]
-                for j, m in enumerate(self.coupling)
+                state[selection] @ self.theta[offsets[j] : offsets[j + 1]]
+                for j, selection in enumerate(self._selections)
             ]
         )
 
@@ -317,7 +312,7 @@ class LSPI:
             "forgetting": self.forgetting,
             "seed": self.seed,
             "n_state_features": self.n_state_features,
-            "coupling": list(self.coupling),
+            "coupling": [m if isinstance(m, int) else list(m) for m in self.coupling],
         }
 
     def save(self, path: Path | str, metadata: dict[str, Any] | None = None) -> None:
@@ -370,7 +365,7 @@ class LSPI:
             forgetting=float(h["forgetting"]),
             seed=h["seed"],
             n_state_features=int(h["n_state_features"]),
-            coupling=tuple(h["coupling"]),
+            coupling=tuple(m if isinstance(m, int) else tuple(m) for m in h["coupling"]),
         )
         n = learner.n_features
         for name, shape in (
@@ -417,6 +412,16 @@ class QuadraticBasis:
         with the constant and the linear ones, psi_2 and up with the constant alone."""
         return (self.size, 1 + self.dimension) + (1,) * (degree - 1)
 
+    def symmetric_coupling(self, degree: int) -> tuple[tuple[int, ...], ...]:
+        """``lq_coupling`` without the terms odd in (s, u): psi_0 with the constant and the
+        products, psi_1 with the linear functions alone, psi_2 and up with the constant. For a
+        problem that mirrors onto itself (dynamics and reward unchanged under s -> -s,
+        u -> -u) its Q-function has no odd terms, so fitting them only fits noise, and a
+        psi_1 constant becomes a push in one direction whatever the state."""
+        products = tuple(range(1 + self.dimension, self.size))
+        linear = tuple(range(1, 1 + self.dimension))
+        return ((0, *products), linear) + ((0,),) * (degree - 1)
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         s = np.asarray(x, float) * self.inverse_scales
         out = np.empty(self.size)
@@ -424,6 +429,41 @@ class QuadraticBasis:
         out[1 : 1 + self.dimension] = s
         np.multiply(s[self._rows], s[self._columns], out=out[1 + self.dimension :])
         return out
+
+
+def _selections(
+    coupling: Any, degree: int, size: int
+) -> tuple[tuple[int | tuple[int, ...], ...], list[slice | np.ndarray]]:
+    """Check ``coupling``; return it normalized and, per psi_j, what to take of the state
+    functions (a slice for a count: a view, no copy, on the hot path)."""
+    if len(coupling) != degree + 1:
+        raise ValueError(
+            f"coupling must give one entry for each of psi_0..psi_{degree}, got {coupling}"
+        )
+    normalized: list[int | tuple[int, ...]] = []
+    selections: list[slice | np.ndarray] = []
+    for entry in coupling:
+        if isinstance(entry, int | np.integer) and not isinstance(entry, bool):
+            if not 1 <= int(entry) <= size:
+                raise ValueError(
+                    f"coupling must give, for each of psi_0..psi_{degree}, a count in "
+                    f"[1, {size}] or a list of indices, got {coupling}"
+                )
+            normalized.append(int(entry))
+            selections.append(slice(0, int(entry)))
+            continue
+        indices = tuple(int(i) for i in entry)
+        if (
+            not indices
+            or len(set(indices)) != len(indices)
+            or not all(0 <= i < size for i in indices)
+        ):
+            raise ValueError(
+                f"coupling indices must be distinct, in [0, {size}) and not empty, got {entry}"
+            )
+        normalized.append(indices)
+        selections.append(np.array(indices, dtype=int))
+    return tuple(normalized), selections
 
 
 def _maximize_chebyshev(c: np.ndarray) -> float:

@@ -246,7 +246,9 @@ class StackEnvironment:
     def stop(self) -> None:
         """End the stream (the vehicle hovers where it is) and wait for the status that
         reports it, with the stream's final counts."""
-        self.link.send(self.vehicle_id, Command(CommandKind.HOLD))
+        reply = self.link.send(self.vehicle_id, Command(CommandKind.HOLD), timeout_s=3.0)
+        if not reply.accepted:
+            return  # a vehicle that is gone or no longer flying has no stream to end
         deadline = time.monotonic() + 1.5
         while time.monotonic() < deadline:
             status = self.link.status(self.vehicle_id)

@@ -19,7 +19,7 @@ from groundstation.learning.agent import (
 )
 from groundstation.learning.cli_learn import add_learn_parser
 from groundstation.learning.flown import load_trajectory_file
-from groundstation.learning.lspi import LSPI, QuadraticBasis
+from groundstation.learning.lspi import LSPI, EpsilonDecay, QuadraticBasis
 from groundstation.learning.references import ReferenceKind, make_reference
 from groundstation.mission import MissionError, load_mission
 from groundstation.runner import plan
@@ -72,8 +72,14 @@ def test_agent_improves_the_load_tracking_on_the_plant() -> None:
     """Online learning on the full plant: after 800 steps (40 s at 20 Hz) the greedy policy
     tracks the line better than the policy it started from (h_0 of ``initial_theta``). Not
     every seed does this well within 800 steps (see the README); this one is the CLI's
-    ``--seed 1``."""
-    config = AgentConfig()
+    ``--seed 1``. The naive first policy (steer towards the error only), all the LQ terms and
+    exploration from 1: the agent's first defaults."""
+    config = AgentConfig(
+        initial_feedforward=0.0,
+        initial_acceleration_feedforward=0.0,
+        symmetric_basis=False,
+        epsilon=EpsilonDecay(1.0, 0.995, 0.05),
+    )
     environment = PlantEnvironment(step_s=config.step_s)
     reference = make_reference("line", CENTER)
     agent = LoadTrackingAgent(config, seed=1)
@@ -81,6 +87,24 @@ def test_agent_improves_the_load_tracking_on_the_plant() -> None:
     run_agent(environment, reference, agent, 800)
     after = run_agent(environment, reference, agent, 400, learn=False).load_rms_error_m(1.0)
     assert after < 0.5 * before, (before, after)
+
+
+def test_agent_improves_on_the_feedforward_first_policy() -> None:
+    """The defaults: h_0 already flies the reference's velocity and acceleration; 800 steps of
+    learning (symmetric basis, exploration from 0.3) improve on it for every seed, by about a
+    third on average (measured 0.66, 0.59, 0.77 of h_0's error)."""
+    config = AgentConfig()
+    environment = PlantEnvironment(step_s=config.step_s)
+    reference = make_reference("line", CENTER)
+    ratios = []
+    for seed in (0, 1, 2):
+        agent = LoadTrackingAgent(config, seed=seed)
+        before = run_agent(environment, reference, agent, 400, learn=False).load_rms_error_m(1.0)
+        run_agent(environment, reference, agent, 800)
+        after = run_agent(environment, reference, agent, 400, learn=False).load_rms_error_m(1.0)
+        ratios.append(after / before)
+    assert max(ratios) < 1.0, ratios
+    assert float(np.mean(ratios)) < 0.75, ratios
 
 
 def test_learn_lspi_cli_writes_policy_trajectory_and_plot(
