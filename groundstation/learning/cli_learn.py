@@ -48,6 +48,38 @@ def add_learn_parser(subparsers: Any) -> None:
     )
     lspi.add_argument("--k-theta", type=int, default=7, help="policy improvement interval")
     lspi.add_argument(
+        "--beta", type=float, default=None, help="beta_Gamma, the prior's weight (AgentConfig: 1)"
+    )
+    lspi.add_argument(
+        "--epsilon",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("INITIAL", "DECAY", "FLOOR"),
+        help="exploration max(FLOOR, INITIAL * DECAY^k) (AgentConfig: 0.3 0.99 0.005)",
+    )
+    lspi.add_argument(
+        "--max-acceleration",
+        type=float,
+        default=None,
+        help="action bounds +- this, m/s^2 (AgentConfig: 2)",
+    )
+    lspi.add_argument(
+        "--h0-feedforward",
+        type=float,
+        default=None,
+        help="the first policy also flies this fraction of the load reference's velocity and "
+        "acceleration (AgentConfig: 1; 0 is a naive h_0 that only steers towards the error)",
+    )
+    lspi.add_argument(
+        "--basis",
+        choices=["symmetric", "lq"],
+        default=None,
+        help="Q-function terms: those of a linear-quadratic Q even in (state, action) "
+        "(AgentConfig: symmetric; the plant and reward mirror onto themselves), or all of "
+        "them (lq)",
+    )
+    lspi.add_argument(
         "--step-s",
         type=float,
         default=None,
@@ -70,6 +102,20 @@ def add_learn_parser(subparsers: Any) -> None:
         type=float,
         default=None,
         help="length of the saved trajectory (one period)",
+    )
+    lspi.add_argument(
+        "--online",
+        action="store_true",
+        help="learn through the running stack instead: sim_link and a vehicle process of "
+        "their own, the learner streaming one setpoint offset per step to the hovering vehicle "
+        "at the vehicle's real rate (--step-s defaults to 0.02 s, 50 Hz)",
+    )
+    lspi.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --online: where the processes' logs go (default: a new temporary folder)",
     )
     lspi.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
     lspi.set_defaults(handler=run_learn_lspi)
@@ -112,7 +158,33 @@ def _progress(description: str, total: int, enabled: bool) -> Any:
     )
 
 
+ONLINE_STEP_S = 0.02  # the vehicle's offboard rate, 50 Hz (the seed learned at 50 Hz)
+
+
 def run_learn_lspi(args: argparse.Namespace) -> int:
+    if getattr(args, "online", False):
+        if args.save_trajectory is not None:
+            print(
+                "loadlift learn lspi: error: --save-trajectory replays the policy on the "
+                "in-process plant; drop --online to use it",
+                file=sys.stderr,
+            )
+            return 2
+        from groundstation.learning.online import OnlineError, OnlineStack
+
+        try:
+            with OnlineStack(args.logs) as stack:
+                return _learn_lspi(args, stack)
+        except OnlineError as failure:
+            print(f"loadlift learn lspi --online: {failure}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("loadlift learn lspi --online: interrupted", file=sys.stderr)
+            return 130
+    return _learn_lspi(args, None)
+
+
+def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
     import numpy as np
     from rich.console import Console
 
@@ -122,6 +194,7 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         PlantEnvironment,
         run_agent,
     )
+    from groundstation.learning.lspi import EpsilonDecay
     from groundstation.learning.references import make_reference
 
     steps = args.steps if args.steps is not None else DEFAULT_STEPS[args.reference]
@@ -131,15 +204,52 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         overrides: dict[str, Any] = {"k_theta": args.k_theta}
         if args.gamma is not None:
             overrides["gamma"] = args.gamma
+        if getattr(args, "beta", None) is not None:
+            overrides["beta"] = args.beta
+        if getattr(args, "epsilon", None) is not None:
+            overrides["epsilon"] = EpsilonDecay(*args.epsilon)
+        if getattr(args, "max_acceleration", None) is not None:
+            overrides["max_acceleration_m_s2"] = args.max_acceleration
+        if getattr(args, "basis", None) is not None:
+            overrides["symmetric_basis"] = args.basis == "symmetric"
+        if getattr(args, "h0_feedforward", None) is not None:
+            overrides["initial_feedforward"] = args.h0_feedforward
+            overrides["initial_acceleration_feedforward"] = args.h0_feedforward
         if args.step_s is not None:
             overrides["step_s"] = args.step_s
+        elif stack is not None:
+            overrides["step_s"] = ONLINE_STEP_S
         config = AgentConfig(**overrides)
         agent = LoadTrackingAgent(config, seed=args.seed)
     except ValueError as failure:
         print(f"loadlift learn lspi: error: {failure}", file=sys.stderr)
         return 2
-    environment = PlantEnvironment(step_s=config.step_s, hover_ned_m=HOVER_NED_M)
-    center = (HOVER_NED_M[0], HOVER_NED_M[1], HOVER_NED_M[2] + environment.cable_length_m)
+    environment: Any
+    if stack is None:
+        environment = PlantEnvironment(step_s=config.step_s, hover_ned_m=HOVER_NED_M)
+        hover = HOVER_NED_M
+    else:
+        from groundstation.learning.online import VEHICLE_ID, StackEnvironment
+        from sim_link.physics.params import REFERENCE_SLUNG_LOAD
+
+        try:
+            environment = StackEnvironment(
+                stack.link,
+                VEHICLE_ID,
+                config.step_s,
+                REFERENCE_SLUNG_LOAD.cable_length_m,
+                check_alive=stack.check_children,
+            )
+        except ValueError as failure:
+            print(f"loadlift learn lspi --online: error: {failure}", file=sys.stderr)
+            return 2
+        Console(stderr=True).print(
+            f"online: sim_link and vehicle {VEHICLE_ID} started, taking off (logs: {stack.logs})"
+        )
+        stack.take_off()
+        hover = environment.prepare()
+    # The load's reference is centred under the hover point.
+    center = (hover[0], hover[1], hover[2] + environment.cable_length_m)
     reference = make_reference(args.reference, center)
 
     console = Console(stderr=True)
@@ -158,6 +268,9 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         except ValueError as failure:  # the plant left the learnable region (non-finite)
             print(f"loadlift learn lspi: learning failed: {failure}", file=sys.stderr)
             return 1
+        finally:
+            if stack is not None:
+                environment.stop()
     wall_s = time.perf_counter() - started
 
     learner_ms = log.learner_step_s * 1e3
@@ -169,6 +282,11 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         "steps": steps,
         "seed": args.seed,
         "step_s": config.step_s,
+        "beta": config.beta,
+        "epsilon": [config.epsilon.initial, config.epsilon.decay, config.epsilon.floor],
+        "max_acceleration_m_s2": config.max_acceleration_m_s2,
+        "h0_feedforward": [config.initial_feedforward, config.initial_acceleration_feedforward],
+        "basis": "symmetric" if config.symmetric_basis else "lq",
         "load_rms_error_m": round(log.load_rms_error_m(), 4),
         "load_peak_error_m": round(log.load_peak_error_m(), 4),
         "learner_step_ms": round(float(np.mean(learner_ms)), 4),
@@ -178,9 +296,21 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         "improvements": agent.learners[0].improvements,
         "final_epsilon": round(agent.learners[0].exploration_probability(), 6),
         "wall_s": round(wall_s, 2),
+        "online": stack is not None,
         "learning_curve_rms_m": [round(float(v), 4) for v in curve_rms],
         "learning_curve_window_steps": window,
     }
+    if stack is None:
+        # The learnt greedy policy alone, from hover: one period to settle, then as long as
+        # the learning's last 20 % -- what learning left, without the exploration in that tail.
+        measured = len(log.t_s[log.tail()])
+        settle = round(reference.period_s / config.step_s)
+        greedy = run_agent(environment, reference, agent, settle + measured, learn=False)
+        fraction = measured / (settle + measured)
+        summary["greedy_load_rms_error_m"] = round(greedy.load_rms_error_m(fraction), 4)
+        summary["greedy_load_peak_error_m"] = round(greedy.load_peak_error_m(fraction), 4)
+    else:
+        summary.update(_online_summary(environment, stack, steps, wall_s))
     if args.save_policy is not None:
         try:
             policy_files = _save_policy(args.save_policy, agent, args.reference)
@@ -227,6 +357,29 @@ def run_learn_lspi(args: argparse.Namespace) -> int:
         summary["plot"] = str(args.plot)
     _print(summary, args.json)
     return 0
+
+
+def _online_summary(environment: Any, stack: Any, steps: int, wall_s: float) -> dict[str, Any]:
+    """What the live run adds: its real rate, missed ticks, and the vehicle's own counts of
+    the offsets it took and refused during this run."""
+    from groundstation.learning.online import VEHICLE_ID
+
+    status = stack.link.status(VEHICLE_ID)
+    totals = status.counters if status is not None else {}
+    before = environment.counters_at_start
+    counters = {name: totals.get(name, 0) - before.get(name, 0) for name in totals}
+    return {
+        "rate_hz": round(steps / wall_s, 2) if wall_s > 0 else None,
+        "late_steps": environment.late_steps,
+        "repeated_telemetry_samples": environment.repeated_samples,
+        "hover_ned_m": [round(v, 3) for v in environment.hover_ned_m],
+        "vehicle_offsets_accepted": counters.get("offsets_accepted", 0),
+        "vehicle_offsets_rejected": counters.get("offsets_rejected", 0),
+        "vehicle_offsets_late": counters.get("offsets_late", 0),
+        "vehicle_mode_after": status.mode.name if status is not None else None,
+        "vehicle_offsets_state": status.offsets if status is not None else "",
+        "logs": str(stack.logs),
+    }
 
 
 def resimulated_deviation_m(trajectory: Any) -> float:
