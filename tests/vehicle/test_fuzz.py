@@ -7,14 +7,15 @@ from vehicle.fuzz import DECODERS, Fuzzer
 
 
 def test_decoders_validator_and_setpoint_path_survive_hostile_input() -> None:
-    counts = Fuzzer(derandomize=True).run(900)
+    counts = Fuzzer(derandomize=True).run(1500)
     assert counts.crashes == 0, "\n".join(counts.crash_examples)
     assert counts.nonfinite_setpoints_sent == 0
-    assert counts.cases >= 850
+    assert counts.cases >= 1400
     for name in DECODERS:
         assert counts.per_target[f"decode.{name}"] > 50
     assert counts.per_target["trajectory"] > 100 and counts.per_target["setpoint"] > 100
     # Meaningful input: some of it is accepted (and its setpoints checked), most rejected.
     assert counts.accepted > 10 and counts.rejected > counts.accepted
-    assert counts.per_target.get("trajectory.accepted", 0) >= 3  # and flown through
+    # and flown through (13 of 300 in the derandomized run: room for hypothesis to vary)
+    assert counts.per_target.get("trajectory.accepted", 0) >= 6
     assert counts.setpoints_checked > 250
