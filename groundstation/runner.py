@@ -102,7 +102,11 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
             tuple(start_ned_m), tuple(tuple(w) for w in waypoints), spec.segment_duration_s
         )
         return plan_shared_payload(
-            spec.method, problem, shared_payload_plant(mission), trajectory_id
+            spec.method,
+            problem,
+            shared_payload_plant(mission),
+            trajectory_id,
+            limits=mission.limits,
         ).trajectory
     result = plan_trajectory(
         spec.method,

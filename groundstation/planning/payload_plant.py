@@ -22,13 +22,14 @@ import numpy as np
 
 from groundstation.planning.cubic import cubic_chain
 from groundstation.planning.evaluate import FlightLog, sample_trajectory
-from groundstation.planning.nelder_mead import NelderMeadConfig, plan_nelder_mead
+from groundstation.planning.nelder_mead import NelderMeadConfig
+from groundstation.planning.payload_shaping import PayloadShapingConfig, plan_shared_payload_move
 from groundstation.planning.swing import PlanResult, SwingFreeProblem
 from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.vehicle_sim import trajectory_setpoints
 from sim_link.physics.params import QuadrotorParams, hummingbird
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
-from vehicle.interface import PolynomialTrajectory, Trajectory
+from vehicle.interface import Limits, Trajectory
 
 SETTLE_S = 30.0  # the PX4-like velocity integrators need ~20 s to take up the cable pull
 
@@ -140,21 +141,25 @@ def plan_shared_payload(
     problem: SwingFreeProblem,
     plant: SharedPayloadPlant,
     trajectory_id: str,
-    max_rollouts: int = 300,
+    max_rollouts: int = 120,
+    limits: Limits | None = None,
 ) -> PlanResult:
     """The leader's trajectory for a shared payload: ``cubic``, or ``nelder-mead`` learnt on
     ``plant`` (the fleet in its formation around the trajectory; the physics does not depend on
-    where the formation is, so the trajectory may be the leader's or the centre's)."""
+    where the formation is, so the trajectory may be the leader's or the centre's) within
+    ``limits`` (``payload_shaping``)."""
     points = problem.points()
     if method == "cubic":
         return PlanResult("cubic", cubic_chain(points[0], points[1:], problem.segment_duration_s))
     if method != "nelder-mead":
         raise ValueError(f"a shared payload is planned with cubic or nelder-mead, not {method!r}")
-    result = plan_nelder_mead(problem, plant, nelder_mead_config(max_rollouts))
-    trajectory = result.trajectory
-    assert isinstance(trajectory, PolynomialTrajectory)
-    renamed = PolynomialTrajectory(trajectory_id, trajectory.breaks_s, trajectory.coefficients)
-    return PlanResult(result.method, renamed, result.iterations, result.rollouts, result.details)
+    return plan_shared_payload_move(
+        problem,
+        plant,
+        limits or Limits(),
+        trajectory_id,
+        PayloadShapingConfig(max_rollouts=max_rollouts),
+    )
 
 
 def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
