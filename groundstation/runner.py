@@ -28,7 +28,7 @@ from sim_link.physics.params import hummingbird
 from vehicle.interface import Limits, Trajectory, VehicleMode
 
 if TYPE_CHECKING:
-    from groundstation.planning.payload_plant import SharedPayloadPlant
+    from groundstation.planning.payload_plant import RingConsensus, SharedPayloadPlant
 
 RESIDUAL_WINDOW_S = 5.0
 
@@ -132,6 +132,28 @@ def shared_payload_plant(mission: Mission) -> SharedPayloadPlant:
         payload,
         vehicles=len(mission.vehicles),
         ring_radius_m=mission.plant.payload_ring_radius_m,
+        consensus=ring_consensus(mission),
+    )
+
+
+def ring_consensus(mission: Mission) -> RingConsensus | None:
+    """The followers' consensus of a shared-payload mission for the in-process fleet (None
+    without a ``[consensus]`` table, or with a virtual leader)."""
+    from groundstation.planning.payload_plant import RingConsensus
+
+    spec = mission.consensus
+    if spec is None or spec.virtual:
+        return None
+    slots = {v.id: index for index, v in enumerate(mission.vehicles)}
+    return RingConsensus(
+        parents=tuple(
+            -1 if v.id == spec.leader_id else slots[spec.parents[v.id]] for v in mission.vehicles
+        ),
+        s1_m_s2=spec.s1_m_s2,
+        s2_m_s2=spec.s2_m_s2,
+        boundary_position_m=spec.boundary_position_m,
+        boundary_velocity_m_s=spec.boundary_velocity_m_s,
+        max_acceleration_m_s2=mission.limits.max_acceleration_m_s2,
     )
 
 

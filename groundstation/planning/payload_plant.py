@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,8 +26,10 @@ from groundstation.planning.evaluate import FlightLog, sample_trajectory
 from groundstation.planning.nelder_mead import NelderMeadConfig
 from groundstation.planning.payload_shaping import PayloadShapingConfig, plan_shared_payload_move
 from groundstation.planning.swing import PlanResult, SwingFreeProblem
+from sim_link.autopilot import controller as ctl
 from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.vehicle_sim import trajectory_setpoints
+from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import QuadrotorParams, hummingbird
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 from vehicle.interface import Limits, Trajectory
@@ -34,8 +37,61 @@ from vehicle.interface import Limits, Trajectory
 SETTLE_S = 30.0  # the PX4-like velocity integrators need ~20 s to take up the cable pull
 
 
+@dataclass(frozen=True)
+class RingConsensus:
+    """The followers of a consensus mission (seed section 7.2) as their vehicle processes fly
+    them: each adds kappa_i of eq. 7.4 with the boundary layer (``vehicle/consensus.py``, which
+    the ground station may not import; the law is four lines) to its acceleration setpoint,
+    from its own state and its parent's one sample old (the telemetry's delay), and the sum is
+    clamped to the vehicle's acceleration limit as ``vehicle.safety`` does. Without it, the
+    in-process fleet's cubic swings 1.7 deg where the stack's swings 1.3-1.6."""
+
+    parents: tuple[int, ...]  # per ring slot: the parent's slot, -1 for the leader
+    s1_m_s2: float
+    s2_m_s2: float
+    boundary_position_m: float
+    boundary_velocity_m_s: float
+    max_acceleration_m_s2: float
+    delay_samples: int = 1
+
+    def __post_init__(self) -> None:
+        if sum(1 for p in self.parents if p < 0) != 1:
+            raise ValueError(f"exactly one leader (parent -1) expected, got {self.parents}")
+        if any(p >= len(self.parents) or p == i for i, p in enumerate(self.parents)):
+            raise ValueError(f"parents must name other slots, got {self.parents}")
+        if self.delay_samples < 0:
+            raise ValueError(f"delay_samples must be >= 0, got {self.delay_samples}")
+
+    def terms(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        parent_positions: np.ndarray,
+        parent_velocities: np.ndarray,
+        offsets: np.ndarray,
+    ) -> np.ndarray:
+        """(N, 3) kappa_i; zero for the leader."""
+        kappa = np.zeros_like(positions)
+        for i, parent in enumerate(self.parents):
+            if parent < 0:
+                continue
+            position_error = (parent_positions[parent] - offsets[parent]) - (
+                positions[i] - offsets[i]
+            )
+            velocity_error = parent_velocities[parent] - velocities[i]
+            kappa[i] = self.s1_m_s2 * _switch(
+                position_error, self.boundary_position_m
+            ) + self.s2_m_s2 * _switch(velocity_error, self.boundary_velocity_m_s)
+        return kappa
+
+
+def _switch(error: np.ndarray, boundary: float) -> np.ndarray:
+    return np.clip(error / boundary, -1.0, 1.0) if boundary > 0.0 else np.sign(error)
+
+
 class SharedPayloadPlant:
-    """``Plant`` (see ``evaluate``) flying a ring of ``vehicles`` with a shared payload."""
+    """``Plant`` (see ``evaluate``) flying a ring of ``vehicles`` with a shared payload, the
+    followers with ``consensus`` if given (else every vehicle flies its shifted reference)."""
 
     def __init__(
         self,
@@ -45,6 +101,7 @@ class SharedPayloadPlant:
         ring_radius_m: float = 0.85,
         sample_period_s: float = 0.02,
         dt_s: float = 0.001,
+        consensus: RingConsensus | None = None,
     ) -> None:
         if not 2 <= vehicles <= 4:
             raise ValueError(f"a shared payload is carried by 2..4 vehicles here, got {vehicles}")
@@ -57,6 +114,9 @@ class SharedPayloadPlant:
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(f"sample_period_s must be a multiple of dt_s, got {sample_period_s}")
         self.steps_per_sample = round(steps)
+        if consensus is not None and len(consensus.parents) != vehicles:
+            raise ValueError(f"consensus names {len(consensus.parents)} slots for {vehicles}")
+        self.consensus = consensus
         self.rollouts = 0
         self._settled: dict[tuple[float, float, float], PayloadFleet] = {}
 
@@ -89,9 +149,11 @@ class SharedPayloadPlant:
             t_ref = np.arange(samples) * dt
             position, velocity, acceleration = sample_trajectory(trajectory, t_ref)
             fleet = self.settled(position[0])
-            payload, attach = fleet.fly(
-                self._references(position, velocity, acceleration), self.steps_per_sample
-            )
+            references = self._references(position, velocity, acceleration)
+            if self.consensus is None:
+                payload, attach = fleet.fly(references, self.steps_per_sample)
+            else:
+                payload, attach = self._fly_in_consensus(fleet, references, self.consensus)
             self.rollouts += 1
             centroid = attach.mean(axis=0)
             angles = swing_angles_rad(payload - centroid)
@@ -110,6 +172,37 @@ class SharedPayloadPlant:
                 )
             )
         return flights
+
+    def _fly_in_consensus(
+        self, fleet: PayloadFleet, references: np.ndarray, consensus: RingConsensus
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Fly sample by sample, each follower's acceleration setpoint plus its kappa_i."""
+        samples = references.shape[1]
+        payload = np.empty((samples, 3))
+        attach = np.empty((len(fleet.vehicles), samples, 3))
+        history: list[tuple[np.ndarray, np.ndarray]] = []
+        limit = consensus.max_acceleration_m_s2
+        for k in range(samples):
+            positions = np.array(
+                [v.plant.state_vector[dyn.PX : dyn.PX + 3] for v in fleet.vehicles]
+            )
+            velocities = np.array(
+                [v.plant.state_vector[dyn.VX : dyn.VX + 3] for v in fleet.vehicles]
+            )
+            history.append((positions, velocities))
+            old_positions, old_velocities = history[max(0, k - consensus.delay_samples)]
+            kappa = consensus.terms(
+                positions, velocities, old_positions, old_velocities, self.offsets_ned_m
+            )
+            sample = references[:, k : k + 1, :].copy()
+            acceleration = sample[:, 0, ctl.SP_ACC : ctl.SP_ACC + 3] + kappa
+            norm = np.linalg.norm(acceleration, axis=1, keepdims=True)
+            acceleration *= np.minimum(1.0, limit / np.maximum(norm, 1e-12))
+            sample[:, 0, ctl.SP_ACC : ctl.SP_ACC + 3] = acceleration
+            p, a = fleet.fly(sample, self.steps_per_sample)
+            payload[k] = p[0]
+            attach[:, k] = a[:, 0]
+        return payload, attach
 
     def _references(
         self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray
@@ -172,6 +265,7 @@ def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
+    "RingConsensus",
     "SharedPayloadPlant",
     "nelder_mead_config",
     "plan_shared_payload",
