@@ -36,6 +36,7 @@ from groundstation.runner import (
     summarize,
     wait_loads_settled,
 )
+from sim_link.physics.shared_payload import ring_positions_ned_m
 from vehicle.interface import (
     Command,
     CommandKind,
@@ -188,13 +189,19 @@ def run_consensus_mission(
         # follower's less its offset. Planned on the ground, moved to where it really is.
         anchor = spec.leader_id if not spec.virtual else spec.followers[0]
 
+        shared = mission.plant.load == "shared"
+
         def leader_hover() -> np.ndarray:
             record = link.latest(anchor)
             if record is None:
                 raise FleetError(f"vehicle {anchor}: no telemetry")
-            return np.array(record.telemetry.position_ned_m) - np.array(
-                spec.offsets_ned_m.get(anchor, (0.0, 0.0, 0.0))
-            )
+            # A shared payload's cables pull every vehicle inwards off its hover point until
+            # its integrators take the pull up: the hover point (the setpoint) is where the
+            # slots are, so no vehicle's reference jumps when the consensus starts.
+            hover = record.telemetry.reference_position_ned_m
+            if not (shared and np.all(np.isfinite(hover))):
+                hover = record.telemetry.position_ned_m
+            return np.array(hover) - np.array(spec.offsets_ned_m.get(anchor, (0.0, 0.0, 0.0)))
 
         progress.phase = f"planning ({mission.trajectory.method})"
         predicted = leader_hover()
@@ -203,9 +210,9 @@ def run_consensus_mission(
         check_limits(trajectory, mission.limits, spec.leader_id)
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
-        shared = mission.plant.load == "shared"
         progress.phase = "waiting for the load to settle"
         if shared:
+            _square_up_ring(mission, link, fleet, ids)
             unsettled = _wait_payload_settled(link, ids)
         else:
             unsettled = [] if wait_loads_settled(link, ids) == [] else ["loads"]
@@ -295,7 +302,7 @@ def run_consensus_mission(
             ),
         }
         if shared:
-            summary.update(_payload_summary(mission, link, ids, move_end, predicted))
+            summary.update(_payload_summary(mission, link, ids, start, move_end, predicted))
             # Each vehicle's own "load angle" is its cable's, slanted by the ring: the payload's
             # swing replaces the per-vehicle swing target.
             summary["targets"].pop("follower_residual_swing<=2x_leader", None)
@@ -305,8 +312,8 @@ def run_consensus_mission(
             )
         if unsettled:
             summary["warnings"] = [
-                "the load still swung more than 0.3 deg when the move started; the residual "
-                "swing includes it"
+                f"the load still swung more than {PAYLOAD_SETTLED_DEG if shared else 0.3} deg "
+                "when the move started; the residual swing includes it"
             ]
     except (FleetError, ValueError, RuntimeError) as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
@@ -327,8 +334,48 @@ def run_consensus_mission(
     return summary
 
 
-PAYLOAD_SETTLED_DEG = 0.3
-PAYLOAD_SETTLE_TIMEOUT_S = 40.0  # the PX4-like integrators take ~20 s to pull the ring out
+# The payload counts as still when it hangs within this of the vertical below the vehicles and
+# every vehicle is this close to its hover point. The residual swing target is a few hundredths
+# of a degree, so the start must be that still; the PX4-like velocity integrators take the
+# cables' pull up with a time constant of ~7 s, so this takes 25-40 s after take-off.
+PAYLOAD_SETTLED_DEG = 0.02
+PAYLOAD_IN_PLACE_M = 0.005
+PAYLOAD_SETTLE_TIMEOUT_S = 60.0
+
+
+RING_MOVE_S = 4.0
+
+
+def _square_up_ring(mission: Mission, link: FleetLink, fleet: Fleet, ids: list[int]) -> None:
+    """Move every vehicle's hover point onto the ring, level, around the hover points' centre.
+    Each vehicle holds where its take-off ended, and the cables had pulled each inwards (and
+    down) by a different few centimetres: left there, the payload hangs off the centroid and a
+    follower's slot (the leader's hover point plus its offset) is not where it hovers."""
+    from groundstation.planning.cubic import cubic_chain
+
+    holds = {}
+    for i in ids:
+        record = link.latest(i)
+        if record is None:
+            raise FleetError(f"vehicle {i}: no telemetry")
+        holds[i] = np.array(record.telemetry.reference_position_ned_m, dtype=float)
+    if not all(np.all(np.isfinite(h)) for h in holds.values()):
+        raise FleetError("a vehicle reports no hover point; cannot square up the payload ring")
+    centre = np.mean(list(holds.values()), axis=0)
+    ring = ring_positions_ned_m(len(ids), mission.plant.payload_ring_radius_m)
+    trajectories: dict[int, Trajectory] = {
+        i: cubic_chain(
+            holds[i],
+            [centre + ring[index] - ring.mean(axis=0)],
+            RING_MOVE_S,
+            trajectory_id=f"{mission.name}-ring-v{i}"[:64],
+        )
+        for index, i in enumerate(ids)
+    }
+    fleet.upload(trajectories)
+    fleet.start_together({i: t.trajectory_id for i, t in trajectories.items()}, lead_s=0.5)
+    time.sleep(RING_MOVE_S + 0.5 + 0.5 * len(ids))
+    fleet.wait_mode([VehicleMode.HOVER], 10.0, "every vehicle hovering on the payload ring")
 
 
 def _payload_track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -340,10 +387,10 @@ def _payload_track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.nda
 
 
 def _wait_payload_settled(link: FleetLink, ids: list[int]) -> list[str]:
-    """Wait until the shared payload has hung within 0.3 deg of the vertical below the
-    vehicles, and every vehicle is back within 5 cm of its hover point (the cables pull the
-    ring inwards until the velocity integrators take the pull up), for 2 s; returns
-    ["payload"] if not at the timeout."""
+    """Wait until the shared payload has hung within ``PAYLOAD_SETTLED_DEG`` of the vertical
+    below the vehicles, and every vehicle is back within ``PAYLOAD_IN_PLACE_M`` of its hover
+    point (the cables pull the ring inwards until the velocity integrators take the pull up),
+    for 2 s; returns ["payload"] if not at the timeout."""
     deadline = time.monotonic() + PAYLOAD_SETTLE_TIMEOUT_S
     still_since = math.inf
     while time.monotonic() < deadline:
@@ -361,7 +408,7 @@ def _wait_payload_settled(link: FleetLink, ids: list[int]) -> list[str]:
                     )
                 )
             )
-            < 0.05
+            < PAYLOAD_IN_PLACE_M
             for i in ids
         )
         if in_place and len(angles) and float(np.degrees(angles).max()) <= PAYLOAD_SETTLED_DEG:
@@ -375,7 +422,12 @@ def _wait_payload_settled(link: FleetLink, ids: list[int]) -> list[str]:
 
 
 def _payload_summary(
-    mission: Mission, link: FleetLink, ids: list[int], move_end: float, start_ned_m: np.ndarray
+    mission: Mission,
+    link: FleetLink,
+    ids: list[int],
+    start: float,
+    move_end: float,
+    start_ned_m: np.ndarray,
 ) -> dict[str, Any]:
     """The shared payload's residual swing through the stack, against the cubic's on the
     in-process fleet (the issue's baseline)."""
@@ -387,6 +439,12 @@ def _payload_summary(
     times, angles = payload_swing_rad(payload_t, payload_p, tracks)
     window = (times > move_end) & (times <= move_end + RESIDUAL_WINDOW_S)
     residual = float(np.degrees(angles[window]).max()) if window.any() else math.nan
+    before = (times > start - 2.0) & (times <= start)
+    still = float(np.degrees(angles[before]).max()) if before.any() else math.nan
+    import os
+
+    if os.environ.get("PSTRACE"):
+        np.save(os.environ["PSTRACE"], np.stack([times - start, angles]))
     waypoints = np.array([start_ned_m + np.array(w) for w in mission.trajectory.waypoints_ned_m])
     cubic = cubic_chain(start_ned_m, waypoints, mission.trajectory.segment_duration_s)
     plant = shared_payload_plant(mission)
@@ -394,6 +452,7 @@ def _payload_summary(
     ratio = residual / cubic_residual if cubic_residual > 0 else math.nan
     return {
         "payload_residual_swing_deg": rounded(residual, 3),
+        "payload_swing_before_start_deg": rounded(still, 3),
         "payload_cubic_residual_swing_deg": rounded(cubic_residual, 3),
         "payload_residual_vs_cubic": rounded(ratio, 3),
     }
