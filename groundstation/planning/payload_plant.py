@@ -234,7 +234,7 @@ def plan_shared_payload(
     problem: SwingFreeProblem,
     plant: SharedPayloadPlant,
     trajectory_id: str,
-    max_rollouts: int = 120,
+    max_rollouts: int = 150,
     limits: Limits | None = None,
 ) -> PlanResult:
     """The leader's trajectory for a shared payload: ``cubic``, or ``nelder-mead`` learnt on

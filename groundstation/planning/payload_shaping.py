@@ -51,13 +51,13 @@ class PayloadShapingConfig:
     and acceleration below that share of the mission's limits (the followers' consensus term
     adds to the acceleration they fly)."""
 
-    max_rollouts: int = 120
+    max_rollouts: int = 150
     window_s: float = 6.0  # the swing is fitted over this long after the move
     swing_frequency_rad_s: float = 1.2  # omega scaling the rates, the fleet's sway mode
     limit_fraction: float = 0.8
-    regularization: float = 1e-3  # weight of the mean squared acceleration [deg^2 / (m/s^2)^2]
+    regularization: float = 3e-4  # weight of the mean squared acceleration [deg^2 / (m/s^2)^2]
     probe_step: float = 0.05  # finite-difference step in b
-    linearizations: int = 3
+    linearizations: int = 4
     polish_step: float = 0.02
 
     def __post_init__(self) -> None:
