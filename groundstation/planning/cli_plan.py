@@ -62,7 +62,10 @@ def add_plan_parser(subparsers: Any) -> None:
         help="dp: the seed's kinematic vehicle, or the vehicle with its tracking controller",
     )
     swing.add_argument(
-        "--max-rollouts", type=int, default=300, help="nelder-mead: flights allowed for learning"
+        "--max-rollouts",
+        type=int,
+        default=None,
+        help="nelder-mead: flights allowed for learning (default: 300; 150 with --payload shared)",
     )
     swing.add_argument(
         "--payload",
@@ -141,8 +144,11 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
             raise ValueError(
                 f"--cable-length-error must be in [-0.9, 9], got {args.cable_length_error}"
             )
-        if args.max_rollouts < 10:
-            raise ValueError(f"--max-rollouts must be >= 10, got {args.max_rollouts}")
+        if args.max_rollouts is None:
+            args.max_rollouts = 150 if args.payload == "shared" else 300
+        if args.max_rollouts < 10 or (args.payload == "shared" and args.max_rollouts < 18):
+            low = 18 if args.payload == "shared" else 10
+            raise ValueError(f"--max-rollouts must be >= {low}, got {args.max_rollouts}")
         shared = args.payload == "shared"
         if shared and args.method not in ("cubic", "nelder-mead"):
             raise ValueError(
@@ -183,15 +189,18 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
     elif args.method == "dp":
         result = plan_dp(problem, model)
     else:
-        if shared:
-            from groundstation.planning.payload_plant import nelder_mead_config
-
-            config = nelder_mead_config(args.max_rollouts)
-        else:
-            config = NelderMeadConfig(max_rollouts=args.max_rollouts)
         with Progress(console=Console(stderr=True), transient=True) as progress:
             task = progress.add_task("nelder-mead rollouts", total=args.max_rollouts)
-            result = plan_nelder_mead(problem, _Counted(plant, progress, task), config)
+            counted = _Counted(plant, progress, task)
+            if shared:
+                from groundstation.planning.payload_plant import plan_shared_payload
+
+                result = plan_shared_payload(
+                    "nelder-mead", problem, counted, "nelder-mead", args.max_rollouts
+                )
+            else:
+                config = NelderMeadConfig(max_rollouts=args.max_rollouts)
+                result = plan_nelder_mead(problem, counted, config)
     plan_time_s = time.perf_counter() - started
 
     logs = plant.evaluate([cubic, result.trajectory], hold_s=5.0)

@@ -46,6 +46,9 @@ class FlightLog:
     velocity_ned_m_s: np.ndarray  # (K, 3)
     load_angles_rad: np.ndarray  # (K, 2)
     load_rates_rad_s: np.ndarray  # (K, 2)
+    # A fleet's flight (shared payload): each other vehicle's position less the leader's and
+    # their formation offset, (K, N - 1, 3); None for one vehicle.
+    formation_error_ned_m: np.ndarray | None = None
 
 
 class Plant(Protocol):

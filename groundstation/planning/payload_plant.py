@@ -22,8 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from groundstation.planning.cubic import cubic_chain
-from groundstation.planning.evaluate import FlightLog, sample_trajectory
-from groundstation.planning.nelder_mead import NelderMeadConfig
+from groundstation.planning.evaluate import FlightLog, Plant, sample_trajectory
 from groundstation.planning.payload_shaping import PayloadShapingConfig, plan_shared_payload_move
 from groundstation.planning.swing import PlanResult, SwingFreeProblem
 from sim_link.autopilot import controller as ctl
@@ -156,6 +155,12 @@ class SharedPayloadPlant:
                 payload, attach = self._fly_in_consensus(fleet, references, self.consensus)
             self.rollouts += 1
             centroid = attach.mean(axis=0)
+            leader = self.consensus.parents.index(-1) if self.consensus is not None else 0
+            others = [i for i in range(len(self.offsets_ned_m)) if i != leader]
+            offsets = self.offsets_ned_m - self.offsets_ned_m[leader]
+            formation = (
+                attach[others] - attach[leader][None] - offsets[others][:, None, :]
+            ).transpose(1, 0, 2)
             angles = swing_angles_rad(payload - centroid)
             t_log = t_ref + dt  # the state after each held sample
             reference, _, _ = sample_trajectory(trajectory, t_log)
@@ -169,6 +174,7 @@ class SharedPayloadPlant:
                     velocity_ned_m_s=np.gradient(centroid, dt, axis=0),
                     load_angles_rad=angles,
                     load_rates_rad_s=np.gradient(angles, dt, axis=0),
+                    formation_error_ned_m=formation,
                 )
             )
         return flights
@@ -220,22 +226,14 @@ class SharedPayloadPlant:
         return math.sqrt(max(self.payload.cable_length_m**2 - radius**2, 0.01))
 
 
-def nelder_mead_config(max_rollouts: int = 300) -> NelderMeadConfig:
-    """Nelder-Mead for the shared payload: its slowest swing is the formation's sway, about
-    1.3 rad/s and still settling seconds after the move, so the value window is longer and the
-    rates are scaled by that mode."""
-    return NelderMeadConfig(
-        max_rollouts=max_rollouts, value_window_s=5.0, swing_frequency_rad_s=1.3
-    )
-
-
 def plan_shared_payload(
     method: str,
     problem: SwingFreeProblem,
-    plant: SharedPayloadPlant,
+    plant: Plant,
     trajectory_id: str,
     max_rollouts: int = 150,
     limits: Limits | None = None,
+    sync_error_bound_m: float | None = None,
 ) -> PlanResult:
     """The leader's trajectory for a shared payload: ``cubic``, or ``nelder-mead`` learnt on
     ``plant`` (the fleet in its formation around the trajectory; the physics does not depend on
@@ -251,7 +249,7 @@ def plan_shared_payload(
         plant,
         limits or Limits(),
         trajectory_id,
-        PayloadShapingConfig(max_rollouts=max_rollouts),
+        PayloadShapingConfig(max_rollouts=max_rollouts, sync_error_bound_m=sync_error_bound_m),
     )
 
 
@@ -267,7 +265,6 @@ def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
 __all__ = [
     "RingConsensus",
     "SharedPayloadPlant",
-    "nelder_mead_config",
     "plan_shared_payload",
     "swing_angles_rad",
 ]

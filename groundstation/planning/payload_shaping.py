@@ -41,8 +41,8 @@ from groundstation.planning.evaluate import FlightLog, Plant
 from groundstation.planning.swing import PlanResult, SwingFreeProblem
 from vehicle.interface import Limits, PolynomialTrajectory
 
-SHAPES = 8  # Legendre shape functions
-DEGREE = 5 + SHAPES  # 13 <= the interface's 15
+SHAPES = 10  # Legendre shape functions
+DEGREE = 5 + SHAPES  # <= the interface's 15
 
 
 @dataclass(frozen=True)
@@ -57,8 +57,12 @@ class PayloadShapingConfig:
     limit_fraction: float = 0.8
     regularization: float = 3e-4  # weight of the mean squared acceleration [deg^2 / (m/s^2)^2]
     probe_step: float = 0.05  # finite-difference step in b
-    linearizations: int = 4
+    linearizations: int = 6
     polish_step: float = 0.02
+    # The followers' formation error (the stack's sync error, which the in-process fleet with
+    # its consensus term reproduces) from sync_from_s on is held under this (None: free).
+    sync_error_bound_m: float | None = 0.045
+    sync_from_s: float = 3.0
 
     def __post_init__(self) -> None:
         if self.max_rollouts < 2 * (SHAPES + 1):
@@ -146,6 +150,15 @@ def swing_features(log: FlightLog, window_s: float, frequency_rad_s: float) -> n
     return features / math.sqrt(max(1, int(window.sum())))
 
 
+def sync_features(log: FlightLog, from_s: float, every: int = 5) -> np.ndarray:
+    """(M, 3) formation errors [m] of every follower from ``from_s`` on (every ``every``-th
+    sample); empty for a flight without a formation."""
+    if log.formation_error_ned_m is None:
+        return np.zeros((0, 3))
+    late = np.flatnonzero(log.t_s >= from_s - 1e-9)[::every]
+    return np.asarray(log.formation_error_ned_m[late].reshape(-1, 3), dtype=float)
+
+
 def plan_shared_payload_move(
     problem: SwingFreeProblem,
     plant: Plant,
@@ -174,20 +187,23 @@ def plan_shared_payload_move(
             "lengthen trajectory.segment_duration_s"
         )
     rollouts = 0
-    flown: list[tuple[float, np.ndarray]] = []
+    # (cost, sync error max [m] or nan, parameters) of every flight
+    flown: list[tuple[float, float, np.ndarray]] = []
 
-    def fly(candidates: list[np.ndarray]) -> list[np.ndarray]:
+    def fly(candidates: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
         nonlocal rollouts
         logs = plant.evaluate(
             [move.trajectory(c, trajectory_id) for c in candidates], hold_s=config.window_s
         )
         rollouts += len(candidates)
-        features = [
-            swing_features(log, config.window_s, config.swing_frequency_rad_s) for log in logs
-        ]
-        for c, y in zip(candidates, features, strict=True):
-            flown.append((float(y @ y), c))
-        return features
+        out = []
+        for c, log in zip(candidates, logs, strict=True):
+            y = swing_features(log, config.window_s, config.swing_frequency_rad_s)
+            e = sync_features(log, config.sync_from_s)
+            sync = float(np.linalg.norm(e, axis=1).max()) if len(e) else math.nan
+            flown.append((float(y @ y), sync, c))
+            out.append((y, e))
+        return out
 
     def violation(b: np.ndarray) -> float:
         speed, acceleration = move.peaks(b)
@@ -202,15 +218,19 @@ def plan_shared_payload_move(
         if rollouts + SHAPES + 1 > config.max_rollouts:
             break
         probes = [b] + [b + config.probe_step * e for e in np.eye(SHAPES)]
-        features = fly(probes)
+        flights = fly(probes)
+        (y0, e0), others = flights[0], flights[1:]
         if math.isnan(initial_value):
-            initial_value = float(features[0] @ features[0])
-        jacobian = np.stack([(f - features[0]) / config.probe_step for f in features[1:]], axis=1)
-        b = _constrained_step(
-            b, features[0], jacobian, move, speed_bound, acceleration_bound, config
-        )
+            initial_value = float(y0 @ y0)
+        jacobian = np.stack([(y - y0) / config.probe_step for y, _ in others], axis=1)
+        sync = None
+        if config.sync_error_bound_m is not None and len(e0):
+            sync_jacobian = np.stack([(e - e0) / config.probe_step for _, e in others], axis=-1)
+            sync = (e0, sync_jacobian, config.sync_error_bound_m)
+        b = _constrained_step(b, y0, jacobian, move, speed_bound, acceleration_bound, config, sync)
     linearized = b.copy()
 
+    bound = config.sync_error_bound_m
     cache: dict[bytes, float] = {}
 
     def objective(x: np.ndarray) -> float:
@@ -218,8 +238,10 @@ def plan_shared_payload_move(
         if key not in cache:
             if rollouts >= config.max_rollouts:
                 raise _BudgetSpent
-            y = fly([np.asarray(x, float)])[0]
-            cache[key] = float(y @ y) + 1e3 * violation(np.asarray(x, float))
+            fly([np.asarray(x, float)])
+            value, sync, _ = flown[-1]
+            over = max(0.0, sync - bound) if bound is not None and math.isfinite(sync) else 0.0
+            cache[key] = value + 1e3 * (violation(np.asarray(x, float)) + over)
         return cache[key]
 
     simplex = np.vstack([b, b + config.polish_step * np.eye(SHAPES)])
@@ -236,16 +258,21 @@ def plan_shared_payload_move(
                 "adaptive": True,
             },
         )
-    feasible = [(v, c) for v, c in flown if violation(c) <= 1e-9]
-    best_value, best = min(feasible, key=lambda item: item[0])
+    feasible = [item for item in flown if violation(item[2]) <= 1e-9]
+    synced = [
+        item for item in feasible if bound is None or not math.isfinite(item[1]) or item[1] <= bound
+    ]
+    best_value, best_sync, best = min(synced or feasible, key=lambda item: item[0])
     speed, acceleration = move.peaks(best)
     details: dict[str, Any] = {
         "parametrization": f"quintic + {SHAPES} Legendre shapes (degree {5 + SHAPES})",
         "initial_value_deg2": [initial_value],
         "linearized_value_deg2": [
-            min((v for v, c in flown if np.array_equal(c, linearized)), default=math.nan)
+            min((v for v, _, c in flown if np.array_equal(c, linearized)), default=math.nan)
         ],
         "best_value_deg2": [best_value],
+        "sync_error_max_m": round(best_sync, 4) if math.isfinite(best_sync) else None,
+        "sync_error_bound_m": bound,
         "peak_speed_m_s": round(float(np.abs(speed).max()), 3),
         "peak_acceleration_m_s2": round(float(np.abs(acceleration).max()), 3),
         "acceleration_bound_m_s2": acceleration_bound,
@@ -264,8 +291,11 @@ def _constrained_step(
     speed_bound: float,
     acceleration_bound: float,
     config: PayloadShapingConfig,
+    sync: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> np.ndarray:
-    """argmin |y0 + J (x - b)|^2 + mu mean(a^2) with |v| and |a| under the bounds on the grid."""
+    """argmin |y0 + J (x - b)|^2 + mu mean(a^2) with |v| and |a| under the bounds on the grid
+    and, with ``sync`` = (e0 (M, 3), its Jacobian (M, 3, shapes), bound), every formation
+    error |e0 + J_e (x - b)| under the bound."""
     scale_v = move.distance_m / move.duration_s
     scale_a = move.distance_m / move.duration_s**2
     a0 = _QUINTIC_RATE[1] * scale_a
@@ -306,6 +336,18 @@ def _constrained_step(
             "jac": lambda x: v_basis,
         },
     ]
+    if sync is not None:
+        e0, e_jacobian, bound = sync
+
+        def sync_margin(x: np.ndarray) -> np.ndarray:
+            e = e0 + e_jacobian @ (x - b)
+            return np.asarray(bound**2 - np.sum(e * e, axis=1))
+
+        def sync_margin_jacobian(x: np.ndarray) -> np.ndarray:
+            e = e0 + e_jacobian @ (x - b)
+            return np.asarray(-2.0 * np.einsum("ma,mas->ms", e, e_jacobian))
+
+        constraints.append({"type": "ineq", "fun": sync_margin, "jac": sync_margin_jacobian})
     result = minimize(
         cost,
         b,
@@ -321,4 +363,10 @@ class _BudgetSpent(Exception):
     pass
 
 
-__all__ = ["PayloadShapingConfig", "plan_shared_payload_move", "shape", "swing_features"]
+__all__ = [
+    "PayloadShapingConfig",
+    "plan_shared_payload_move",
+    "shape",
+    "swing_features",
+    "sync_features",
+]
