@@ -101,12 +101,15 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
         problem = SwingFreeProblem(
             tuple(start_ned_m), tuple(tuple(w) for w in waypoints), spec.segment_duration_s
         )
+        # With followers in consensus the stack's sync target (<= 0.05 m from 3 s on) binds
+        # too: the in-process fleet reproduces the stack's formation error within ~2 mm.
         return plan_shared_payload(
             spec.method,
             problem,
             shared_payload_plant(mission),
             trajectory_id,
             limits=mission.limits,
+            sync_error_bound_m=0.045 if mission.consensus is not None else None,
         ).trajectory
     result = plan_trajectory(
         spec.method,

@@ -61,7 +61,7 @@ class PayloadShapingConfig:
     polish_step: float = 0.02
     # The followers' formation error (the stack's sync error, which the in-process fleet with
     # its consensus term reproduces) from sync_from_s on is held under this (None: free).
-    sync_error_bound_m: float | None = 0.045
+    sync_error_bound_m: float | None = None
     sync_from_s: float = 3.0
 
     def __post_init__(self) -> None:
@@ -81,6 +81,9 @@ class PayloadShapingConfig:
             raise ValueError(f"limit_fraction must be <= 1, got {self.limit_fraction}")
         if not (math.isfinite(self.regularization) and self.regularization >= 0.0):
             raise ValueError(f"regularization must be finite and >= 0, got {self.regularization}")
+        bound = self.sync_error_bound_m
+        if bound is not None and not (math.isfinite(bound) and bound > 0.0):
+            raise ValueError(f"sync_error_bound_m must be None or finite and > 0, got {bound!r}")
         if self.linearizations < 1:
             raise ValueError(f"linearizations must be >= 1, got {self.linearizations}")
 
