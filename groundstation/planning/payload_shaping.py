@@ -9,20 +9,28 @@ take up the pull. No model in ``swing`` or ``dp`` describes it, so the planner l
 flights, as Nelder-Mead does, but uses what the flights say more directly:
 
 1. The move is ``X0 + D sigma(t / T)`` along the travel direction with ``sigma`` the
-   rest-to-rest quintic plus ``s^3 (1 - s)^3 sum_j b_j P_j(2 s - 1)`` (Legendre ``P_0..P_7``):
-   every ``b`` meets the six boundary conditions exactly (degree 13).
+   rest-to-rest quintic plus ``s^3 (1 - s)^3 sum_j b_j P_j(2 s - 1)`` (Legendre ``P_0..P_9``):
+   every ``b`` meets the six boundary conditions exactly (degree 15, the interface's most).
 2. The closed-loop fleet is linear in its reference for these small swings, so the swing after
    the move (angles and rates / omega, in degrees, sampled over ``window_s``) is close to
    ``y(b) = y0 + J b``. ``J`` comes from ``len(b) + 1`` flights (one batch), and ``b`` from a
    least-squares problem with the trajectory's acceleration and speed held below a fraction of
-   the limits at every grid point (SLSQP); a second linearization at that ``b`` removes what
-   the first missed.
+   the limits at every grid point (SLSQP); further linearizations at the new ``b`` remove what
+   the nonlinearity (a few degrees of swing during the move) made the previous one miss.
+   With ``sync_error_bound_m`` the followers' formation errors (the flight log's, linearized
+   the same way) from ``sync_from_s`` on are held under it too: a move that stills the payload
+   with large accelerations late in the move pulls the vehicles apart there.
 3. Nelder-Mead then polishes ``b`` on the flights' own cost (mean square of ``y``) plus a
-   penalty on any acceleration or speed over the bounds, from a small simplex around it.
+   penalty on any acceleration, speed or formation error over the bounds, from a small simplex
+   around it. The answer is the best flight inside every bound (inside the speed and
+   acceleration bounds if none met the formation bound).
 
-The step 2 start matters: Nelder-Mead from the quintic in the five-parameter basis of
+The linearized start matters: Nelder-Mead from the quintic in the five-parameter basis of
 ``nelder_mead`` needs ~600 flights to reach 0.055 of the cubic's residual and ends at a
 trajectory peaking at 5.1 m/s^2.
+
+The price of stilling a 1.2 rad/s mode in 4 s: the move overshoots the goal by ~0.1 m and back,
+peaks at the acceleration bound and swings the payload 5-7 deg while it moves.
 """
 
 from __future__ import annotations

@@ -141,13 +141,13 @@ def test_analyze_rejects_bad_files(tmp_path: Path, capsys: pytest.CaptureFixture
 
 
 def test_shared_payload_nelder_mead_beats_the_cubic(capsys: pytest.CaptureFixture[str]) -> None:
-    # A short learning budget: the full one (300 rollouts) is the benchmark figure.
+    # A short learning budget: the full one (150 rollouts) is the benchmark figure.
     argv = ["plan", "swing-free", "--payload", "shared", "--vehicles", "3"]
     assert run([*argv, "--method", "nelder-mead", "--max-rollouts", "40", "--json"]) == 0
     summary = last_json(capsys)
     assert summary["payload"] == "shared" and summary["vehicles"] == 3
     assert summary["rollouts"] <= 40
-    assert 0.0 < float(summary["residual_ratio"]) < 0.7  # type: ignore[arg-type]
+    assert 0.0 < float(summary["residual_ratio"]) < 0.2  # type: ignore[arg-type]  # 0.067
     assert float(summary["cubic_residual_swing_deg"]) > 0.5  # type: ignore[arg-type]
 
 
