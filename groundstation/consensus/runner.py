@@ -441,10 +441,6 @@ def _payload_summary(
     residual = float(np.degrees(angles[window]).max()) if window.any() else math.nan
     before = (times > start - 2.0) & (times <= start)
     still = float(np.degrees(angles[before]).max()) if before.any() else math.nan
-    import os
-
-    if os.environ.get("PSTRACE"):
-        np.save(os.environ["PSTRACE"], np.stack([times - start, angles]))
     waypoints = np.array([start_ned_m + np.array(w) for w in mission.trajectory.waypoints_ned_m])
     cubic = cubic_chain(start_ned_m, waypoints, mission.trajectory.segment_duration_s)
     plant = shared_payload_plant(mission)
