@@ -353,14 +353,26 @@ def _square_up_ring(mission: Mission, link: FleetLink, fleet: Fleet, ids: list[i
     follower's slot (the leader's hover point plus its offset) is not where it hovers."""
     from groundstation.planning.cubic import cubic_chain
 
-    holds = {}
-    for i in ids:
-        record = link.latest(i)
-        if record is None:
-            raise FleetError(f"vehicle {i}: no telemetry")
-        holds[i] = np.array(record.telemetry.reference_position_ned_m, dtype=float)
-    if not all(np.all(np.isfinite(h)) for h in holds.values()):
-        raise FleetError("a vehicle reports no hover point; cannot square up the payload ring")
+    def hover_points() -> dict[int, np.ndarray]:
+        points = {}
+        for i in ids:
+            record = link.latest(i)
+            if record is not None:
+                points[i] = np.array(record.telemetry.reference_position_ned_m, dtype=float)
+        return points
+
+    # HOVER is reported as offboard starts; the first telemetry with its setpoint may follow.
+    deadline = time.monotonic() + 5.0
+    holds = hover_points()
+    while not (len(holds) == len(ids) and all(np.all(np.isfinite(h)) for h in holds.values())):
+        if time.monotonic() > deadline:
+            missing = sorted(set(ids) - {i for i, h in holds.items() if np.all(np.isfinite(h))})
+            raise FleetError(
+                f"vehicles {missing} report no hover point 5 s after take-off; cannot square up "
+                "the payload ring"
+            )
+        time.sleep(0.1)
+        holds = hover_points()
     centre = np.mean(list(holds.values()), axis=0)
     ring = ring_positions_ned_m(len(ids), mission.plant.payload_ring_radius_m)
     trajectories: dict[int, Trajectory] = {
