@@ -1,6 +1,6 @@
 """``loadlift sitl --mission consensus-payload``: four vehicle processes carry one payload through
 the whole stack, the followers in consensus. Two full missions (the plan and its cubic
-baseline, about five minutes): marked slow, outside the default suite; run with
+baseline, about 2.5 minutes): marked slow, outside the default suite; run with
 ``pytest -m slow``. The bounds are looser than the issue's targets (the README gives the
 measured numbers): the test guards the mechanism (a still start, the ring kept apart, the
 plan far better than the cubic flown the same way), not a busy machine's timing."""
