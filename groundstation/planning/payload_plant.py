@@ -17,24 +17,80 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from groundstation.planning.cubic import cubic_chain
-from groundstation.planning.evaluate import FlightLog, sample_trajectory
-from groundstation.planning.nelder_mead import NelderMeadConfig, plan_nelder_mead
+from groundstation.planning.evaluate import FlightLog, Plant, sample_trajectory
+from groundstation.planning.payload_shaping import PayloadShapingConfig, plan_shared_payload_move
 from groundstation.planning.swing import PlanResult, SwingFreeProblem
+from sim_link.autopilot import controller as ctl
 from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.vehicle_sim import trajectory_setpoints
+from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import QuadrotorParams, hummingbird
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
-from vehicle.interface import PolynomialTrajectory, Trajectory
+from vehicle.interface import Limits, Trajectory
 
 SETTLE_S = 30.0  # the PX4-like velocity integrators need ~20 s to take up the cable pull
 
 
+@dataclass(frozen=True)
+class RingConsensus:
+    """The followers of a consensus mission (seed section 7.2) as their vehicle processes fly
+    them: each adds kappa_i of eq. 7.4 with the boundary layer (``vehicle/consensus.py``, which
+    the ground station may not import; the law is four lines) to its acceleration setpoint,
+    from its own state and its parent's one sample old (the telemetry's delay), and the sum is
+    clamped to the vehicle's acceleration limit as ``vehicle.safety`` does. Without it, the
+    in-process fleet's cubic swings 1.7 deg where the stack's swings 1.3-1.6."""
+
+    parents: tuple[int, ...]  # per ring slot: the parent's slot, -1 for the leader
+    s1_m_s2: float
+    s2_m_s2: float
+    boundary_position_m: float
+    boundary_velocity_m_s: float
+    max_acceleration_m_s2: float
+    delay_samples: int = 1
+
+    def __post_init__(self) -> None:
+        if sum(1 for p in self.parents if p < 0) != 1:
+            raise ValueError(f"exactly one leader (parent -1) expected, got {self.parents}")
+        if any(p >= len(self.parents) or p == i for i, p in enumerate(self.parents)):
+            raise ValueError(f"parents must name other slots, got {self.parents}")
+        if self.delay_samples < 0:
+            raise ValueError(f"delay_samples must be >= 0, got {self.delay_samples}")
+
+    def terms(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        parent_positions: np.ndarray,
+        parent_velocities: np.ndarray,
+        offsets: np.ndarray,
+    ) -> np.ndarray:
+        """(N, 3) kappa_i; zero for the leader."""
+        kappa = np.zeros_like(positions)
+        for i, parent in enumerate(self.parents):
+            if parent < 0:
+                continue
+            position_error = (parent_positions[parent] - offsets[parent]) - (
+                positions[i] - offsets[i]
+            )
+            velocity_error = parent_velocities[parent] - velocities[i]
+            kappa[i] = self.s1_m_s2 * _switch(
+                position_error, self.boundary_position_m
+            ) + self.s2_m_s2 * _switch(velocity_error, self.boundary_velocity_m_s)
+        return kappa
+
+
+def _switch(error: np.ndarray, boundary: float) -> np.ndarray:
+    return np.clip(error / boundary, -1.0, 1.0) if boundary > 0.0 else np.sign(error)
+
+
 class SharedPayloadPlant:
-    """``Plant`` (see ``evaluate``) flying a ring of ``vehicles`` with a shared payload."""
+    """``Plant`` (see ``evaluate``) flying a ring of ``vehicles`` with a shared payload, the
+    followers with ``consensus`` if given (else every vehicle flies its shifted reference)."""
 
     def __init__(
         self,
@@ -44,6 +100,7 @@ class SharedPayloadPlant:
         ring_radius_m: float = 0.85,
         sample_period_s: float = 0.02,
         dt_s: float = 0.001,
+        consensus: RingConsensus | None = None,
     ) -> None:
         if not 2 <= vehicles <= 4:
             raise ValueError(f"a shared payload is carried by 2..4 vehicles here, got {vehicles}")
@@ -56,6 +113,9 @@ class SharedPayloadPlant:
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(f"sample_period_s must be a multiple of dt_s, got {sample_period_s}")
         self.steps_per_sample = round(steps)
+        if consensus is not None and len(consensus.parents) != vehicles:
+            raise ValueError(f"consensus names {len(consensus.parents)} slots for {vehicles}")
+        self.consensus = consensus
         self.rollouts = 0
         self._settled: dict[tuple[float, float, float], PayloadFleet] = {}
 
@@ -88,11 +148,19 @@ class SharedPayloadPlant:
             t_ref = np.arange(samples) * dt
             position, velocity, acceleration = sample_trajectory(trajectory, t_ref)
             fleet = self.settled(position[0])
-            payload, attach = fleet.fly(
-                self._references(position, velocity, acceleration), self.steps_per_sample
-            )
+            references = self._references(position, velocity, acceleration)
+            if self.consensus is None:
+                payload, attach = fleet.fly(references, self.steps_per_sample)
+            else:
+                payload, attach = self._fly_in_consensus(fleet, references, self.consensus)
             self.rollouts += 1
             centroid = attach.mean(axis=0)
+            leader = self.consensus.parents.index(-1) if self.consensus is not None else 0
+            others = [i for i in range(len(self.offsets_ned_m)) if i != leader]
+            offsets = self.offsets_ned_m - self.offsets_ned_m[leader]
+            formation = (
+                attach[others] - attach[leader][None] - offsets[others][:, None, :]
+            ).transpose(1, 0, 2)
             angles = swing_angles_rad(payload - centroid)
             t_log = t_ref + dt  # the state after each held sample
             reference, _, _ = sample_trajectory(trajectory, t_log)
@@ -106,9 +174,41 @@ class SharedPayloadPlant:
                     velocity_ned_m_s=np.gradient(centroid, dt, axis=0),
                     load_angles_rad=angles,
                     load_rates_rad_s=np.gradient(angles, dt, axis=0),
+                    formation_error_ned_m=formation,
                 )
             )
         return flights
+
+    def _fly_in_consensus(
+        self, fleet: PayloadFleet, references: np.ndarray, consensus: RingConsensus
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Fly sample by sample, each follower's acceleration setpoint plus its kappa_i."""
+        samples = references.shape[1]
+        payload = np.empty((samples, 3))
+        attach = np.empty((len(fleet.vehicles), samples, 3))
+        history: list[tuple[np.ndarray, np.ndarray]] = []
+        limit = consensus.max_acceleration_m_s2
+        for k in range(samples):
+            positions = np.array(
+                [v.plant.state_vector[dyn.PX : dyn.PX + 3] for v in fleet.vehicles]
+            )
+            velocities = np.array(
+                [v.plant.state_vector[dyn.VX : dyn.VX + 3] for v in fleet.vehicles]
+            )
+            history.append((positions, velocities))
+            old_positions, old_velocities = history[max(0, k - consensus.delay_samples)]
+            kappa = consensus.terms(
+                positions, velocities, old_positions, old_velocities, self.offsets_ned_m
+            )
+            sample = references[:, k : k + 1, :].copy()
+            acceleration = sample[:, 0, ctl.SP_ACC : ctl.SP_ACC + 3] + kappa
+            norm = np.linalg.norm(acceleration, axis=1, keepdims=True)
+            acceleration *= np.minimum(1.0, limit / np.maximum(norm, 1e-12))
+            sample[:, 0, ctl.SP_ACC : ctl.SP_ACC + 3] = acceleration
+            p, a = fleet.fly(sample, self.steps_per_sample)
+            payload[k] = p[0]
+            attach[:, k] = a[:, 0]
+        return payload, attach
 
     def _references(
         self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray
@@ -126,35 +226,31 @@ class SharedPayloadPlant:
         return math.sqrt(max(self.payload.cable_length_m**2 - radius**2, 0.01))
 
 
-def nelder_mead_config(max_rollouts: int = 300) -> NelderMeadConfig:
-    """Nelder-Mead for the shared payload: its slowest swing is the formation's sway, about
-    1.3 rad/s and still settling seconds after the move, so the value window is longer and the
-    rates are scaled by that mode."""
-    return NelderMeadConfig(
-        max_rollouts=max_rollouts, value_window_s=5.0, swing_frequency_rad_s=1.3
-    )
-
-
 def plan_shared_payload(
     method: str,
     problem: SwingFreeProblem,
-    plant: SharedPayloadPlant,
+    plant: Plant,
     trajectory_id: str,
-    max_rollouts: int = 300,
+    max_rollouts: int = 150,
+    limits: Limits | None = None,
+    sync_error_bound_m: float | None = None,
 ) -> PlanResult:
     """The leader's trajectory for a shared payload: ``cubic``, or ``nelder-mead`` learnt on
     ``plant`` (the fleet in its formation around the trajectory; the physics does not depend on
-    where the formation is, so the trajectory may be the leader's or the centre's)."""
+    where the formation is, so the trajectory may be the leader's or the centre's) within
+    ``limits`` (``payload_shaping``)."""
     points = problem.points()
     if method == "cubic":
         return PlanResult("cubic", cubic_chain(points[0], points[1:], problem.segment_duration_s))
     if method != "nelder-mead":
         raise ValueError(f"a shared payload is planned with cubic or nelder-mead, not {method!r}")
-    result = plan_nelder_mead(problem, plant, nelder_mead_config(max_rollouts))
-    trajectory = result.trajectory
-    assert isinstance(trajectory, PolynomialTrajectory)
-    renamed = PolynomialTrajectory(trajectory_id, trajectory.breaks_s, trajectory.coefficients)
-    return PlanResult(result.method, renamed, result.iterations, result.rollouts, result.details)
+    return plan_shared_payload_move(
+        problem,
+        plant,
+        limits or Limits(),
+        trajectory_id,
+        PayloadShapingConfig(max_rollouts=max_rollouts, sync_error_bound_m=sync_error_bound_m),
+    )
 
 
 def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
@@ -167,8 +263,8 @@ def swing_angles_rad(below_ned_m: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
+    "RingConsensus",
     "SharedPayloadPlant",
-    "nelder_mead_config",
     "plan_shared_payload",
     "swing_angles_rad",
 ]
