@@ -3,9 +3,12 @@
 The SPEC grammar is sim_link's (``sim_link.faults``); ``@t=`` counts from the moment the first
 vehicle arms (the plant's event log says when), so a time lands at the same point of the
 mission however long the processes took to start. Plant faults (link, motor, cog, gust) go to
-sim_link's fault port; process faults are the launcher's: ``kill:groundstation`` and
-``kill:vehicle=N`` SIGKILL the process group (a crash, no clean shutdown), ``restart:vehicle=N``
-starts that vehicle process again.
+sim_link's fault port; process faults are the launcher's: ``kill:groundstation``,
+``kill:vehicle=N`` and ``kill:plant`` SIGKILL the process group (a crash, no clean shutdown),
+``restart:vehicle=N`` starts that vehicle process again, ``restart:plant`` starts a fresh
+sim_link on the same ports (killing the running one first: a crash and reboot). A fresh plant
+has every vehicle disarmed on the ground; its event log is a new file that the report reads
+after the first.
 
 What happened comes from two witnesses that no fault can silence: sim_link's event log (true
 flight modes and 20 Hz poses of the plant) and a passive Zenoh observer (no liveliness token,
@@ -110,25 +113,38 @@ class Observer:
 
 @dataclass
 class PlantLog:
-    """sim_link's event log, read incrementally."""
+    """sim_link's event log, read incrementally; after a plant restart, one file per plant
+    process (``add``), read in order. Each event carries ``plant_start`` (0: the first)."""
 
     path: Path
     events: list[dict[str, Any]] = field(default_factory=list)
-    _offset: int = 0
-    _partial: str = ""
+    _paths: list[Path] = field(default_factory=list)
+    _offsets: dict[Path, int] = field(default_factory=dict)
+    _partial: dict[Path, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._paths.append(self.path)
+
+    def add(self, path: Path) -> None:
+        """The log of a restarted plant."""
+        self.read()
+        self._paths.append(path)
 
     def read(self) -> None:
-        if not self.path.exists():
-            return
-        with self.path.open() as handle:
-            handle.seek(self._offset)
-            text = handle.read()
-            self._offset = handle.tell()
-        lines = (self._partial + text).split("\n")
-        self._partial = lines.pop()
-        for line in lines:
-            with contextlib.suppress(json.JSONDecodeError):
-                self.events.append(json.loads(line))
+        for index, path in enumerate(self._paths):
+            if not path.exists():
+                continue
+            with path.open() as handle:
+                handle.seek(self._offsets.get(path, 0))
+                text = handle.read()
+                self._offsets[path] = handle.tell()
+            lines = (self._partial.get(path, "") + text).split("\n")
+            self._partial[path] = lines.pop()
+            for line in lines:
+                with contextlib.suppress(json.JSONDecodeError):
+                    event = json.loads(line)
+                    event["plant_start"] = index
+                    self.events.append(event)
 
     def first_arm_unix_s(self) -> float | None:
         for event in self.events:
@@ -191,8 +207,14 @@ class FaultRun:
     def station_killed(self) -> bool:
         return "groundstation" in self.killed
 
-    def poll(self, children: dict[str, Child], respawn_vehicle: Callable[[int], Child]) -> None:
-        """Read the plant log; apply every fault that is due."""
+    def poll(
+        self,
+        children: dict[str, Child],
+        respawn_vehicle: Callable[[int], Child],
+        respawn_plant: Callable[[], tuple[Child, Path]] | None = None,
+    ) -> None:
+        """Read the plant log; apply every fault that is due. ``respawn_plant`` starts a fresh
+        sim_link and returns it with the path of its event log."""
         self.plant.read()
         if self.anchor_unix_s is None:
             self.anchor_unix_s = self.plant.first_arm_unix_s()
@@ -204,17 +226,35 @@ class FaultRun:
             if time.time() < self.anchor_unix_s + (fault.spec.at_s or 0.0):
                 break
             fault.applied_unix_s = time.time()
-            fault.result = self._apply(fault.spec, children, respawn_vehicle)
+            fault.result = self._apply(fault.spec, children, respawn_vehicle, respawn_plant)
 
     def _apply(
         self,
         spec: FaultSpec,
         children: dict[str, Child],
         respawn_vehicle: Callable[[int], Child],
+        respawn_plant: Callable[[], tuple[Child, Path]] | None = None,
     ) -> str:
         if spec.kind.in_plant:
+            if "sim_link" in self.killed:
+                return "error: sim_link is not running"
             return _send_to_plant(self.fault_port, spec.without_time())
-        name = "groundstation" if spec.target == "groundstation" else f"vehicle {spec.vehicle_id}"
+        name = {"groundstation": "groundstation", "plant": "sim_link"}.get(
+            spec.target, f"vehicle {spec.vehicle_id}"
+        )
+        if spec.kind == FaultKind.RESTART and spec.target == "plant":
+            if respawn_plant is None:
+                return "error: this launcher cannot restart the plant"
+            child = children.get(name)
+            if child is not None and child.popen.poll() is None:
+                self.killed.add(name)  # a crash first, as a reboot would be
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(child.popen.pid, signal.SIGKILL)
+                child.popen.wait()
+            children[name], events_path = respawn_plant()
+            self.plant.add(events_path)
+            self.killed.discard(name)
+            return "ok"
         if spec.kind == FaultKind.KILL:
             child = children.get(name)
             if child is None or child.popen.poll() is not None:
@@ -270,6 +310,8 @@ class FaultRun:
             entry["vehicles"] = {
                 str(v): self._vehicle_effects(v, start, end, transitions) for v in targets
             }
+            if fault.spec.kind == FaultKind.RESTART and fault.spec.target == "plant":
+                entry["fresh_plant"] = self._fresh_plant(start)
             entries.append(entry)
         data_lost: dict[str, Any] = {"mavlink": self.plant.link_stats()}
         cut = next(
@@ -289,6 +331,36 @@ class FaultRun:
             "data_lost": data_lost,
         }
 
+    def _fresh_plant(self, start: float) -> dict[str, Any]:
+        """What each vehicle of the plant started at ``start`` did: armed at all, how fast and
+        how high it went (a fresh plant is on the ground; nothing may fly it without a new
+        start from the ground station)."""
+        index = max(
+            (e["plant_start"] for e in self.plant.events if e["unix_s"] >= start), default=0
+        )
+        out: dict[str, Any] = {"plant_start": index}
+        for vehicle_id in self.vehicle_ids:
+            own = [
+                e
+                for e in self.plant.events
+                if e.get("plant_start") == index and e.get("vehicle") == vehicle_id
+            ]
+            modes = [e for e in own if e["event"] == "mode"]
+            poses = [e for e in own if e["event"] == "pose"]
+            out[str(vehicle_id)] = {
+                "up_after_s": round(own[0]["unix_s"] - start, 3) if own else None,
+                "armed": any(m["armed"] for m in modes),
+                "modes": sorted({m["mode"] for m in modes}),
+                "max_speed_m_s": round(
+                    max((float(np.linalg.norm(p["velocity_ned_m_s"])) for p in poses), default=0.0),
+                    3,
+                ),
+                "max_height_m": round(
+                    max((-float(p["position_ned_m"][2]) for p in poses), default=0.0), 3
+                ),
+            }
+        return out
+
     def _vehicle_effects(
         self, vehicle_id: int, start: float, end: float, transitions: list[VehicleTransition]
     ) -> dict[str, Any]:
@@ -305,6 +377,7 @@ class FaultRun:
                         "landed": mode["landed"],
                         "failsafe": mode["failsafe"],
                         "after_s": round(mode["unix_s"] - start, 3),
+                        **({"plant_start": mode["plant_start"]} if mode["plant_start"] else {}),
                     }
                 )
         for t in transitions:

@@ -143,11 +143,11 @@ def run_sitl(config: SitlConfig) -> int:
     fault_run: FaultRun | None = None
     fault_args: list[str] = []
     observer_args: list[str] = []
+    events_path = logs / "plant_events.jsonl"
     if specs:
         fault_port = free_udp_block(1)
-        events_path = logs / "plant_events.jsonl"
         observer = f"tcp/127.0.0.1:{free_tcp_port()}"
-        fault_args = ["--fault-port", str(fault_port), "--events", str(events_path)]
+        fault_args = ["--fault-port", str(fault_port)]
         observer_args = ["--zenoh-connect", observer]
     summary: dict[str, Any] = {"ok": False, "mission": mission.name}
     interrupted = False
@@ -156,42 +156,51 @@ def run_sitl(config: SitlConfig) -> int:
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, on_signal)
-    try:
-        children.append(
-            spawn(
+
+    def start_plant() -> tuple[Child, Path]:
+        """sim_link, or a fresh one after a plant restart (a new log and event log; it is
+        stopped last, with the first)."""
+        starts = sum(1 for c in children if c.name.startswith("sim_link"))
+        events = events_path if starts == 0 else logs / f"plant_events.restart{starts}.jsonl"
+        child = spawn(
+            "sim_link" if starts == 0 else f"sim_link restart {starts}",
+            [
+                "-m",
                 "sim_link",
-                [
-                    "-m",
-                    "sim_link",
-                    "--vehicles",
-                    str(vehicles),
-                    "--speed",
-                    str(config.speed),
-                    "--load",
-                    mission.plant.load,
-                    "--load-mass-kg",
-                    str(mission.plant.load_mass_kg),
-                    "--cable-length-m",
-                    str(mission.plant.cable_length_m),
-                    "--payload-ring-radius-m",
-                    str(mission.plant.payload_ring_radius_m),
-                    "--controller",
-                    mission.plant.controller,
-                    "--offboard-port-base",
-                    str(base),
-                    "--local-port-base",
-                    str(base + vehicles),
-                    "--gcs-local-port-base",
-                    str(base + 2 * vehicles),
-                    "--gcs-port",
-                    str(base + 3 * vehicles),
-                    *secured.sim_link,
-                    *fault_args,
-                ],
-                logs,
-            )
+                "--vehicles",
+                str(vehicles),
+                "--speed",
+                str(config.speed),
+                "--load",
+                mission.plant.load,
+                "--load-mass-kg",
+                str(mission.plant.load_mass_kg),
+                "--cable-length-m",
+                str(mission.plant.cable_length_m),
+                "--payload-ring-radius-m",
+                str(mission.plant.payload_ring_radius_m),
+                "--controller",
+                mission.plant.controller,
+                "--offboard-port-base",
+                str(base),
+                "--local-port-base",
+                str(base + vehicles),
+                "--gcs-local-port-base",
+                str(base + 2 * vehicles),
+                "--gcs-port",
+                str(base + 3 * vehicles),
+                *secured.sim_link,
+                *fault_args,
+                *(["--events", str(events)] if specs else []),
+            ],
+            logs,
         )
-        named["sim_link"] = children[0]
+        children.insert(0, child)
+        named["sim_link"] = child
+        return child, events
+
+    try:
+        start_plant()
         if specs:
             fault_run = FaultRun(
                 specs, [v.id for v in mission.vehicles], fault_port, events_path, observer
@@ -247,7 +256,7 @@ def run_sitl(config: SitlConfig) -> int:
         deadline = time.monotonic() + config.timeout_s
         while True:
             if fault_run is not None:
-                fault_run.poll(named, start_vehicle)
+                fault_run.poll(named, start_vehicle, start_plant)
             # A dead child first: the ground station may notice it (and exit) in the same
             # instant, and then the child's death is the cause worth reporting.
             for name, child in named.items():

@@ -202,6 +202,9 @@ def summarize(
         "failsafe_events": int(counters.get("failsafe_events", 0)),
         "rejected_inputs": int(counters.get("rejected_inputs", 0)),
         "clamped_setpoints": int(counters.get("clamped_setpoints", 0)),
+        # The autopilot link's one-way latency the vehicle measured (TIMESYNC) and flies ahead by.
+        "link_latency_ms": counters.get("link_latency_ms"),
+        "lookahead_ms": counters.get("lookahead_ms"),
         "telemetry_samples": len(samples),
     }
 

@@ -12,6 +12,8 @@ Fault SPEC grammar (``python -m sim_link --fault SPEC`` and ``loadlift sitl --fa
     gust:vehicle=N,north_n=F,east_n=F,down_n=F[,duration_s=S]   a force at the body origin
                                                   (NED, N) for S seconds (default 1 s)
     kill:groundstation | kill:vehicle=N | restart:vehicle=N      process faults (launcher only)
+    kill:plant | restart:plant    sim_link killed; restarted (killed first if it runs): a fresh
+                                  plant on the same ports, every vehicle disarmed on the ground
 
 ``@t=`` is simulated seconds since the plant started for ``python -m sim_link``, and seconds
 since the first vehicle armed for ``loadlift sitl``; without it a fault applies at once.
@@ -94,14 +96,17 @@ _REQUIRED: dict[FaultKind, tuple[str, ...]] = {
     FaultKind.COG: ("vehicle",),
     FaultKind.GUST: ("vehicle",),
     FaultKind.KILL: (),
-    FaultKind.RESTART: ("vehicle",),
+    FaultKind.RESTART: (),
 }
+# Process targets written as a bare word (``kill:groundstation``, ``restart:plant``).
+_PROCESS_TARGETS = {FaultKind.KILL: ("groundstation", "plant"), FaultKind.RESTART: ("plant",)}
 _INTEGER_KEYS = {"vehicle", "index", "off", "seed"}
 
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """One parsed fault. ``target`` is "groundstation" for ``kill:groundstation``."""
+    """One parsed fault. ``target`` is "groundstation" or "plant" for a process fault on
+    them (``kill:groundstation``, ``restart:plant``), else "vehicle"."""
 
     kind: FaultKind
     values: dict[str, float] = field(default_factory=dict)
@@ -142,15 +147,16 @@ def parse_fault(text: str) -> FaultSpec:
     target = "vehicle"
     allowed = _KEYS[kind]
     for item in filter(None, (part.strip() for part in args.split(","))):
-        if kind == FaultKind.KILL and item == "groundstation":
-            target = "groundstation"
+        if item in _PROCESS_TARGETS.get(kind, ()):
+            target = item
             continue
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep:
-            if kind == FaultKind.KILL:
+            if kind in _PROCESS_TARGETS:
+                words = " or ".join(_PROCESS_TARGETS[kind])
                 raise FaultError(
-                    f"fault {text!r}: kill takes groundstation or vehicle=N, got {item!r}"
+                    f"fault {text!r}: {kind.value} takes {words} or vehicle=N, got {item!r}"
                 )
             raise FaultError(f"fault {text!r}: expected KEY=VALUE, got {item!r}")
         if key not in allowed:
@@ -165,10 +171,12 @@ def parse_fault(text: str) -> FaultSpec:
         if key in _INTEGER_KEYS and value != int(value):
             raise FaultError(f"fault {text!r}: {key} must be a whole number, got {raw}")
         values[key] = value
-    if kind == FaultKind.KILL and target != "groundstation" and "vehicle" not in values:
-        raise FaultError(f"fault {text!r}: kill needs groundstation or vehicle=N")
-    if kind == FaultKind.KILL and target == "groundstation" and values:
-        raise FaultError(f"fault {text!r}: kill:groundstation takes no other keys")
+    if kind in _PROCESS_TARGETS:
+        words = " or ".join(_PROCESS_TARGETS[kind])
+        if target == "vehicle" and "vehicle" not in values:
+            raise FaultError(f"fault {text!r}: {kind.value} needs {words} or vehicle=N")
+        if target != "vehicle" and values:
+            raise FaultError(f"fault {text!r}: {kind.value}:{target} takes no other keys")
     for key in _REQUIRED[kind]:
         if key not in values:
             raise FaultError(f"fault {text!r}: {kind.value} needs {key}=")

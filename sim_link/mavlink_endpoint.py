@@ -422,11 +422,10 @@ class VehicleEndpoint:
             if message.tc1 == 0:
                 self._send(
                     link,
+                    # PX4 answers with its clock in tc1 and the request's ts1; this dialect has
+                    # no target extension fields, so the answer goes to the link (as PX4 does).
                     mavlink.MAVLink_timesync_message(
-                        tc1=int(self._wall_clock() * 1e9),
-                        ts1=message.ts1,
-                        target_system=message.get_srcSystem(),
-                        target_component=message.get_srcComponent(),
+                        tc1=int(self._wall_clock() * 1e9), ts1=message.ts1
                     ),
                 )
         elif kind == "PING":

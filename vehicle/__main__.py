@@ -71,9 +71,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--prefix", default="loadlift", help="Zenoh key prefix")
     parser.add_argument("--fleet", default="default", help="fleet name in the keys")
     parser.add_argument(
-        "--rate-hz", type=float, default=50.0, help="offboard setpoint rate (1-250)"
+        "--rate-hz",
+        type=float,
+        default=VehicleConfig.rate_hz,
+        help="offboard setpoint rate, 1-250 (default %(default)s; on a lossy link a lost "
+        "setpoint is replaced one period later)",
     )
     parser.add_argument("--telemetry-rate-hz", type=float, default=50.0)
+    parser.add_argument(
+        "--max-latency-lookahead-s",
+        type=float,
+        default=VehicleConfig.max_latency_lookahead_s,
+        help="sample the trajectory ahead of now by the autopilot link's measured one-way "
+        "latency (MAVLink TIMESYNC), at most this much; 0 turns it off (default %(default)s)",
+    )
     parser.add_argument(
         "--attitude-mode",
         action="store_true",
@@ -159,6 +170,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> VehicleConfig:
         keys=Keys(args.prefix, args.fleet),
         rate_hz=args.rate_hz,
         telemetry_rate_hz=args.telemetry_rate_hz,
+        max_latency_lookahead_s=args.max_latency_lookahead_s,
         limits=limits,
         attitude_mode=args.attitude_mode,
         attitude_gains=AttitudeGains(hover_thrust=args.hover_thrust),

@@ -29,12 +29,12 @@ import math
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError, System
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
-from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import (
     AccelerationNed,
     Attitude,
@@ -45,6 +45,7 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync, TelemetryError
 
+from vehicle.link_latency import PROBE_PERIOD_S, LinkLatency
 from vehicle.mavlink_signing import SigningRelay
 
 log = logging.getLogger(__name__)
@@ -156,6 +157,13 @@ class AutopilotState:
     """Load messages dropped as malformed (missing or non-finite fields)."""
     setpoints_rejected: int = 0
     """Setpoints refused before reaching MAVSDK (non-finite values, thrust outside 0..1)."""
+    status_fresh: set[str] = field(default_factory=set)
+    """Which of "armed", "flight_mode", "landed_state" arrived since the link was last lost;
+    until all three have, they describe the autopilot that was there before (which may have
+    rebooted since)."""
+    link_latency_s: float = math.nan
+    """One-way latency of the autopilot link, s: half the median TIMESYNC round trip (NaN
+    while no recent answer)."""
 
 
 class AutopilotError(RuntimeError):
@@ -231,6 +239,8 @@ class AutopilotLink:
         self._offboard_started_monotonic_s = math.nan
         self._offboard_confirmed = False
         self._closing = False
+        self.latency = LinkLatency()
+        self._latency_lock = threading.Lock()
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -332,6 +342,15 @@ class AutopilotLink:
         """True from a successful ``start_offboard`` until ``stop_offboard``, a link loss, or
         the autopilot leaving OFFBOARD (or never showing it within 3 s)."""
         return self._offboard_active
+
+    @property
+    def offboard_settled(self) -> bool:
+        """True once the autopilot has shown OFFBOARD since ``start_offboard`` succeeded, or the
+        3 s it has to show it are over. Before that a mode other than OFFBOARD is the one the
+        last HEARTBEAT (1 Hz, and lost ones on a lossy link) carried, not a mode change."""
+        return self._offboard_confirmed or (
+            time.monotonic() - self._offboard_started_monotonic_s > _OFFBOARD_CONFIRM_S
+        )
 
     async def wait_connected(self, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` (s) for the link to be up; return whether it is."""
@@ -564,6 +583,11 @@ class AutopilotLink:
             return
         if was and not connected:
             log.warning("autopilot link lost (%s)", self.url)
+            # What comes back may be another autopilot (a reboot): forget its status.
+            self.state.status_fresh.clear()
+            self.state.flight_mode = int(FlightMode.UNKNOWN)
+            self.state.flight_mode_name = "UNKNOWN"
+            self.state.landed_state_name = "UNKNOWN"
             if self._offboard_active:
                 self._offboard_active = False
                 self._start_aux("stop_stream", self._stop_stream)
@@ -654,6 +678,38 @@ class AutopilotLink:
             LOAD_MESSAGE, self._on_sdk_thread("load", self._on_load_message)
         )
         self._sdk_subscriptions.append((direct_plugin.unsubscribe_message, handle))
+        handle = direct_plugin.subscribe_message(
+            "TIMESYNC", self._on_sdk_thread("timesync", self._on_timesync)
+        )
+        self._sdk_subscriptions.append((direct_plugin.unsubscribe_message, handle))
+        self._tasks.append(loop.create_task(self._probe_latency(), name="autopilot-latency"))
+
+    async def _probe_latency(self) -> None:
+        """TIMESYNC requests at PROBE_PERIOD_S; ``_on_timesync`` times their answers."""
+        direct = self._direct
+        plugin = getattr(direct, "_plugin", None)
+        if plugin is None:
+            return
+        while True:
+            await asyncio.sleep(PROBE_PERIOD_S)
+            now_ns = time.monotonic_ns()
+            with self._latency_lock:
+                self.state.link_latency_s = self.latency.one_way_s(now_ns)
+            if not self.state.connected:
+                continue
+            with self._latency_lock:
+                ts1 = self.latency.request(now_ns)
+            fields = {"tc1": 0, "ts1": ts1, "target_system": self._system_id, "target_component": 1}
+            message = MavlinkMessage(
+                message_name="TIMESYNC",
+                target_system_id=self._system_id,
+                target_component_id=1,
+                fields_json=json.dumps(fields),
+            )
+            try:
+                plugin.send_message(message)  # queues one message: microseconds, like setpoints
+            except Exception as error:  # a failed probe only leaves the estimate stale
+                log.debug("TIMESYNC probe not sent: %s", error)
 
     def _on_sdk_thread(
         self, name: str, handler: Callable[[Any], None]
@@ -724,11 +780,13 @@ class AutopilotLink:
 
     def _on_armed(self, armed: bool) -> None:
         self.state.armed = bool(armed)
+        self.state.status_fresh.add("armed")
 
     def _on_flight_mode(self, mode: FlightMode) -> None:
         mode = FlightMode(int(mode))
         self.state.flight_mode = int(mode)
         self.state.flight_mode_name = mode.name
+        self.state.status_fresh.add("flight_mode")
         if not self._offboard_active:
             return
         if mode == FlightMode.OFFBOARD:
@@ -742,6 +800,7 @@ class AutopilotLink:
     def _on_landed_state(self, landed: LandedState) -> None:
         landed = LandedState(int(landed))
         self.state.landed_state_name = landed.name
+        self.state.status_fresh.add("landed_state")
         if landed != LandedState.UNKNOWN:
             self.state.in_air = landed in _IN_AIR
 
@@ -755,6 +814,21 @@ class AutopilotLink:
 
     def _on_health(self, health: Any) -> None:
         self.state.health_ok = bool(health.is_local_position_ok and health.is_armable)
+
+    def _on_timesync(self, message: Any) -> None:
+        if message.system_id != self._system_id:
+            return
+        now_ns = time.monotonic_ns()
+        fields = json.loads(message.fields_json)
+        try:
+            tc1, ts1 = int(fields["tc1"]), int(fields["ts1"])
+        except (KeyError, TypeError, ValueError):
+            return
+        if tc1 == 0:
+            return  # a request (the autopilot syncing to us), not an answer
+        with self._latency_lock:
+            if self.latency.reply(ts1, now_ns):
+                self.state.link_latency_s = self.latency.one_way_s(now_ns)
 
     def _on_load_message(self, message: Any) -> None:
         if message.component_id != LOAD_COMPONENT_ID or message.system_id != self._system_id:

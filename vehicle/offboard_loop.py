@@ -47,6 +47,7 @@ from vehicle.safety import (
 from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
 
 MAX_STORED_TRAJECTORIES = 16
+OFFBOARD_ATTEMPTS = 3  # entering offboard after take-off
 EXIT_GRACE_S = 3.0
 AIRBORNE = (
     VehicleMode.TAKING_OFF,
@@ -63,7 +64,9 @@ class VehicleConfig:
     autopilot_url: str = "udpin://0.0.0.0:14540"
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     keys: Keys = field(default_factory=Keys)
-    rate_hz: float = 50.0
+    # 100 Hz: PX4 holds the last setpoint until the next, so on a lossy link each lost one
+    # leaves a stale setpoint for a period; at 50 Hz that jerk was enough to swing the load.
+    rate_hz: float = 100.0
     telemetry_rate_hz: float = 50.0
     limits: Limits = field(default_factory=Limits)
     attitude_mode: bool = False
@@ -72,6 +75,9 @@ class VehicleConfig:
     groundstation_lost_land_delay_s: float = 5.0
     discovery_timeout_s: float = 60.0
     mavlink_signing_key: bytes | None = None  # sign the autopilot link (MAVLink 2, 32 bytes)
+    # Sample the trajectory this far ahead of now, up to this bound: the measured one-way
+    # latency of the autopilot link, so each setpoint takes effect at the time it is for.
+    max_latency_lookahead_s: float = 0.3
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicle_id <= 255:
@@ -80,6 +86,13 @@ class VehicleConfig:
             raise ValueError(f"rate_hz must be in [1, 250], got {self.rate_hz}")
         if not (math.isfinite(self.telemetry_rate_hz) and 1.0 <= self.telemetry_rate_hz <= 250.0):
             raise ValueError(f"telemetry_rate_hz must be in [1, 250], got {self.telemetry_rate_hz}")
+        if not (
+            math.isfinite(self.max_latency_lookahead_s)
+            and 0.0 <= self.max_latency_lookahead_s <= 1.0
+        ):
+            raise ValueError(
+                f"max_latency_lookahead_s must be in [0, 1], got {self.max_latency_lookahead_s}"
+            )
         for name in (
             "groundstation_timeout_s",
             "groundstation_lost_land_delay_s",
@@ -263,7 +276,11 @@ class VehicleNode:
             # Back (or first contact): report what the autopilot does, never resume offboard;
             # but only once its mode and landed state have arrived (a restarted process knows
             # nothing yet, and "IDLE" would be a lie about a vehicle in the air).
-            if state.flight_mode_name == "UNKNOWN" or state.landed_state_name == "UNKNOWN":
+            if (
+                len(state.status_fresh) < 3
+                or state.flight_mode_name == "UNKNOWN"
+                or state.landed_state_name == "UNKNOWN"
+            ):
                 return
             if state.armed and state.in_air:
                 self._set_mode(
@@ -308,7 +325,7 @@ class VehicleNode:
         # The autopilot left offboard on its own (its failsafe, RC, another client).
         offboard_modes = (VehicleMode.HOVER, VehicleMode.TRACKING)
         if self.mode in offboard_modes and self.autopilot.offboard_active:
-            if state.flight_mode_name != "OFFBOARD":
+            if state.flight_mode_name != "OFFBOARD" and self.autopilot.offboard_settled:
                 self._offboard_lost_since = min(self._offboard_lost_since, now)
                 if now - self._offboard_lost_since > 1.0:
                     self.active = None
@@ -368,11 +385,19 @@ class VehicleNode:
                 if self.mode != VehicleMode.TAKING_OFF:
                     return  # a command took over while we waited
                 self._hold_here()
-                try:
-                    await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
-                except AutopilotError as error:
-                    self._set_mode(VehicleMode.HOLD, f"could not enter offboard: {error}")
-                    return
+                for attempt in range(1, OFFBOARD_ATTEMPTS + 1):
+                    try:
+                        await self.autopilot.start_offboard(self.hold_point, self.hold_yaw)
+                        break
+                    except AutopilotError as error:
+                        # A lossy link can lose every retransmission of the mode switch or of
+                        # its answer (MAVSDK gives up after 2 s); try again while it is up.
+                        if attempt == OFFBOARD_ATTEMPTS or not self.autopilot.state.connected:
+                            self._set_mode(VehicleMode.HOLD, f"could not enter offboard: {error}")
+                            return
+                        self.counters["offboard_retries"] = (
+                            self.counters.get("offboard_retries", 0) + 1
+                        )
                 self._set_mode(VehicleMode.HOVER, "take-off complete; hovering in offboard")
         finally:
             self._entering_offboard = False
@@ -387,9 +412,17 @@ class VehicleNode:
 
     # --- setpoints -----------------------------------------------------------------------------
 
+    def lookahead_s(self) -> float:
+        """How far ahead of now the trajectory is sampled: the autopilot link's measured
+        one-way latency (TIMESYNC), at most ``max_latency_lookahead_s``; 0 while unmeasured."""
+        latency = self.autopilot.state.link_latency_s
+        if not math.isfinite(latency):
+            return 0.0
+        return min(max(latency, 0.0), self.config.max_latency_lookahead_s)
+
     def current_setpoint(self) -> Setpoint | None:
         if self.mode == VehicleMode.TRACKING and self.active is not None:
-            t = time.time() - self.active.start_unix_s
+            t = time.time() - self.active.start_unix_s + self.lookahead_s()
             sample = self.active.trajectory.sample(t)
             yaw = sample.yaw_rad if self.active.trajectory.has_yaw else self.hold_yaw
             acceleration = sample.acceleration_ned_m_s2
@@ -635,11 +668,22 @@ class VehicleNode:
             failsafe=self.failsafe,
             active_trajectory=active,
             loaded_trajectories=tuple(self.trajectories),
-            counters=dict(self.counters),
+            counters=dict(self.counters) | self._latency_counters(),
             autopilot_connected=self.autopilot.state.connected,
             autopilot_url=self.config.autopilot_url,
             consensus=self.consensus_state,
         )
+
+    def _latency_counters(self) -> dict[str, int]:
+        """The autopilot link's one-way latency and the look-ahead flown, in ms (absent while
+        unmeasured)."""
+        latency = self.autopilot.state.link_latency_s
+        if not math.isfinite(latency):
+            return {}
+        return {
+            "link_latency_ms": round(1000.0 * latency),
+            "lookahead_ms": round(1000.0 * self.lookahead_s()),
+        }
 
     # --- consensus (a follower of seed section 7.2; the law is vehicle/consensus.py) ---------
 

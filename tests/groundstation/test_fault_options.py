@@ -12,7 +12,9 @@ from groundstation.launcher import SitlConfig, run_sitl
     [
         ("link:vehicle=3,loss=20", "vehicle 3 is not in the mission"),
         ("link:vehicle=1,loss=200", "loss must be in [0, 100]"),
-        ("kill:plant", "kill takes groundstation or vehicle=N"),
+        ("kill:plane", "kill takes groundstation or plant or vehicle=N"),
+        ("restart:groundstation", "restart takes plant or vehicle=N"),
+        ("restart:plant,vehicle=1", "restart:plant takes no other keys"),
         ("motor:vehicle=1", "motor needs index="),
         ("gust:vehicle=1,north_n=1@5", "@t=SECONDS"),
     ],

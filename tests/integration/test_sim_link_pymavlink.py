@@ -428,3 +428,20 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
     assert gcs_link["bad_packets"] == gcs_link["rejected_setpoints"] == 0
     assert vehicle["counters"]["offboard_rejected"] == len(bad_setpoints) + flood
     assert vehicle["counters"]["offboard_setpoints"] >= streamer.count * 0.95
+
+
+@pytest.mark.timeout(60)
+def test_timesync_requests_are_answered_like_px4(sim, gcs, mav) -> None:
+    """PX4 answers TIMESYNC (tc1 = 0) with its clock in tc1 and the request's ts1; the vehicle
+    times these round trips to fly ahead of the link latency. An answer is not answered."""
+    mavlink = mav.dialect
+    for ts1 in (123_456_789, 987_654_321):
+        t = gcs.now()
+        gcs.send(mavlink.MAVLink_timesync_message(0, ts1))
+        reply = gcs.wait_msg("TIMESYNC", lambda m, ts1=ts1: m.ts1 == ts1, since=t, timeout_s=2.0)
+        assert reply.tc1 > 0 and reply.get_srcSystem() == 1
+        assert abs(reply.tc1 / 1e9 - time.time()) < 5.0  # its clock, in ns
+    t = gcs.now()
+    gcs.send(mavlink.MAVLink_timesync_message(5, 42))
+    time.sleep(0.5)
+    assert not gcs.select("TIMESYNC", lambda m: m.ts1 == 42, since=t)

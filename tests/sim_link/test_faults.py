@@ -31,6 +31,14 @@ def test_spec_grammar_parses_every_kind() -> None:
     assert parse_fault("gust:vehicle=1,north_n=2,duration_s=0.5").values["north_n"] == 2
     assert parse_fault("cog:vehicle=1,x_m=0.02").at_s is None
     assert parse_fault("restart:vehicle=1@t=9").kind == FaultKind.RESTART
+    plant = parse_fault("restart:plant@t=6")
+    assert (plant.kind, plant.target, plant.vehicle_id, plant.at_s) == (
+        FaultKind.RESTART,
+        "plant",
+        None,
+        6,
+    )
+    assert parse_fault("kill:plant").target == "plant"
 
 
 @pytest.mark.parametrize(
@@ -46,7 +54,8 @@ def test_spec_grammar_parses_every_kind() -> None:
         ("link:vehicle=1,latency_ms=fast", "latency_ms must be a number"),
         ("link:vehicle=1@5", "@t=SECONDS"),
         ("kill:groundstation,vehicle=1", "takes no other keys"),
-        ("kill", "needs groundstation or vehicle=N"),
+        ("kill", "needs groundstation or plant or vehicle=N"),
+        ("restart", "needs plant or vehicle=N"),
         ("link:vehicle=1,loss=1,loss=2", "loss given twice"),
     ],
 )
