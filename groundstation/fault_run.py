@@ -6,7 +6,8 @@ mission however long the processes took to start. Plant faults (link, motor, cog
 sim_link's fault port; process faults are the launcher's: ``kill:groundstation``,
 ``kill:vehicle=N`` and ``kill:plant`` SIGKILL the process group (a crash, no clean shutdown),
 ``restart:vehicle=N`` starts that vehicle process again, ``restart:plant`` starts a fresh
-sim_link on the same ports (killing the running one first: a crash and reboot). A fresh plant
+sim_link on the same ports (killing the running one first and keeping it down ``down_s``, 4 s
+by default: a crash and a reboot). A fresh plant
 has every vehicle disarmed on the ground; its event log is a new file that the report reads
 after the first.
 
@@ -38,6 +39,9 @@ from groundstation.processes import Child
 from sim_link.faults import FaultKind, FaultSpec, parse_fault
 from vehicle.interface import Keys, MessageError, Status, Telemetry
 
+# A restarted plant stays down this long (s) by default: a PX4 reboot takes seconds, longer
+# than MAVSDK's 3 s without a HEARTBEAT, so the vehicle sees its autopilot go.
+RESTART_DOWN_S = 4.0
 SETTLE_TIMEOUT_S = 90.0  # after the ground station is gone: wait this long for every landing
 
 
@@ -197,6 +201,7 @@ class FaultRun:
         self.plant = PlantLog(events_path)
         self.observer = Observer(keys or Keys(), observer_endpoint)
         self.killed: set[str] = set()
+        self._plant_due: tuple[float, Callable[[], tuple[Child, Path]]] | None = None
         self.station_gone_unix_s: float | None = None
         self.anchor_unix_s: float | None = None
 
@@ -216,6 +221,11 @@ class FaultRun:
         """Read the plant log; apply every fault that is due. ``respawn_plant`` starts a fresh
         sim_link and returns it with the path of its event log."""
         self.plant.read()
+        if self._plant_due is not None and time.time() >= self._plant_due[0]:
+            respawn, self._plant_due = self._plant_due[1], None
+            children["sim_link"], events_path = respawn()
+            self.plant.add(events_path)
+            self.killed.discard("sim_link")
         if self.anchor_unix_s is None:
             self.anchor_unix_s = self.plant.first_arm_unix_s()
             if self.anchor_unix_s is None:
@@ -246,17 +256,18 @@ class FaultRun:
             if respawn_plant is None:
                 return "error: this launcher cannot restart the plant"
             child = children.get(name)
+            self.killed.add(name)
             if child is not None and child.popen.poll() is None:
-                self.killed.add(name)  # a crash first, as a reboot would be
-                with contextlib.suppress(ProcessLookupError):
+                with contextlib.suppress(ProcessLookupError):  # a crash first, then the reboot
                     os.killpg(child.popen.pid, signal.SIGKILL)
                 child.popen.wait()
-            children[name], events_path = respawn_plant()
-            self.plant.add(events_path)
-            self.killed.discard(name)
+            self._plant_due = (time.time() + spec.get("down_s", RESTART_DOWN_S), respawn_plant)
             return "ok"
         if spec.kind == FaultKind.KILL:
             child = children.get(name)
+            if name == "sim_link" and self._plant_due is not None:
+                self._plant_due = None  # killed again before its reboot: it stays down
+                return "ok"
             if child is None or child.popen.poll() is not None:
                 return f"error: {name} is not running"
             self.killed.add(name)
@@ -281,12 +292,35 @@ class FaultRun:
             self.station_gone_unix_s = now
         self.plant.read()
         timed_out = now - self.station_gone_unix_s > SETTLE_TIMEOUT_S
-        if self.plant.settled(self.vehicle_ids) or timed_out:
+        if (self.plant.settled(self.vehicle_ids) and self._reconnected()) or timed_out:
             for fault in self.faults:
                 if fault.applied_unix_s is None:
                     fault.result = "not applied: the run ended first"
             return True
         return False
+
+    def _reconnected(self) -> bool:
+        """After a plant restart: the fresh plant is up and every vehicle process has said what
+        it found there (a status other than the lost link), so the report shows it."""
+        restarts = [
+            f.applied_unix_s
+            for f in self.faults
+            if f.spec.kind == FaultKind.RESTART
+            and f.spec.target == "plant"
+            and f.applied_unix_s is not None
+        ]
+        if not restarts:
+            return True
+        if self._plant_due is not None:
+            return False
+        transitions, _ = self.observer.snapshot()
+        for vehicle_id in self.vehicle_ids:
+            after = [
+                t for t in transitions if t.vehicle_id == vehicle_id and t.unix_s > restarts[-1]
+            ]
+            if not after or after[-1].mode in ("AUTOPILOT_LOST", "CONNECTING"):
+                return False
+        return True
 
     def report(self, recording_path: Path | None) -> dict[str, Any]:
         """The ``faults`` and ``data_lost`` parts of the launcher's summary."""
@@ -393,6 +427,12 @@ class FaultRun:
                 )
         events.sort(key=lambda e: e["after_s"])
         result: dict[str, Any] = {"transitions": events}
+        # The hold, landing and disarm of the plant that was flying at the fault; a fresh plant
+        # after a restart starts in HOLD, disarmed, on the ground, which is none of these.
+        current = max(
+            (e["plant_start"] for e in self.plant.events if e["unix_s"] <= start), default=0
+        )
+        own = [e for e in events if e.get("plant_start", 0) <= current]
         times, positions, velocities = self.plant.poses(vehicle_id)
         if times.size:
             at = int(np.argmin(np.abs(times - start)))
@@ -400,13 +440,13 @@ class FaultRun:
             result["speed_at_fault_m_s"] = round(float(np.linalg.norm(velocities[at])), 3)
         # The hold: from the first HOLD (vehicle process or plant) to the first landing, which
         # may come after a later fault (a restart, say).
-        hold = next((e for e in events if e["mode"] == "HOLD"), None)
+        hold = next((e for e in own if e["mode"] == "HOLD"), None)
         if hold is not None:
             hold_t = start + hold["after_s"]
             landings = [
                 m["unix_s"]
                 for m in self.plant.modes(vehicle_id)
-                if m["mode"] == "LAND" and m["unix_s"] >= hold_t
+                if m["mode"] == "LAND" and m["unix_s"] >= hold_t and m["plant_start"] <= current
             ] + [
                 t.unix_s
                 for t in transitions
@@ -423,7 +463,7 @@ class FaultRun:
                 result["hold_duration_s"] = round(float(min(land_t, times.max()) - hold_t), 3)
             if land is not None:
                 result["land_after_s"] = land["after_s"]
-        down = next((e for e in events if e["source"] == "plant" and not e["armed"]), None)
+        down = next((e for e in own if e["source"] == "plant" and not e["armed"]), None)
         if down is not None:
             result["disarmed_after_s"] = down["after_s"]
         return result

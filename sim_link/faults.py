@@ -12,8 +12,9 @@ Fault SPEC grammar (``python -m sim_link --fault SPEC`` and ``loadlift sitl --fa
     gust:vehicle=N,north_n=F,east_n=F,down_n=F[,duration_s=S]   a force at the body origin
                                                   (NED, N) for S seconds (default 1 s)
     kill:groundstation | kill:vehicle=N | restart:vehicle=N      process faults (launcher only)
-    kill:plant | restart:plant    sim_link killed; restarted (killed first if it runs): a fresh
-                                  plant on the same ports, every vehicle disarmed on the ground
+    kill:plant | restart:plant[,down_s=S]   sim_link killed; restarted (killed first if it
+                 runs, then down S seconds, default 4, as a reboot is): a fresh plant on the
+                 same ports, every vehicle disarmed on the ground
 
 ``@t=`` is simulated seconds since the plant started for ``python -m sim_link``, and seconds
 since the first vehicle armed for ``loadlift sitl``; without it a fault applies at once.
@@ -88,7 +89,7 @@ _KEYS: dict[FaultKind, dict[str, tuple[float, float]]] = {
         "duration_s": (0.001, 600.0),
     },
     FaultKind.KILL: {"vehicle": (1, 16)},
-    FaultKind.RESTART: {"vehicle": (1, 16)},
+    FaultKind.RESTART: {"vehicle": (1, 16), "down_s": (0.0, 600.0)},
 }
 _REQUIRED: dict[FaultKind, tuple[str, ...]] = {
     FaultKind.LINK: ("vehicle",),
@@ -175,8 +176,11 @@ def parse_fault(text: str) -> FaultSpec:
         words = " or ".join(_PROCESS_TARGETS[kind])
         if target == "vehicle" and "vehicle" not in values:
             raise FaultError(f"fault {text!r}: {kind.value} needs {words} or vehicle=N")
-        if target != "vehicle" and values:
+        extra = set(values) - ({"down_s"} if target == "plant" else set())
+        if target != "vehicle" and extra:
             raise FaultError(f"fault {text!r}: {kind.value}:{target} takes no other keys")
+        if target == "vehicle" and "down_s" in values:
+            raise FaultError(f"fault {text!r}: down_s is for restart:plant only")
     for key in _REQUIRED[kind]:
         if key not in values:
             raise FaultError(f"fault {text!r}: {kind.value} needs {key}=")

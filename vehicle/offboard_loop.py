@@ -138,6 +138,7 @@ class VehicleNode:
         self._failsafe_landing = False
         self._entering_offboard = False
         self._offboard_lost_since = math.inf
+        self._lost_airborne = False  # the autopilot link went while the vehicle flew
         self._status_dirty = True
         self._command_lock = asyncio.Lock()
         self._tasks: set[asyncio.Task[None]] = set()
@@ -269,6 +270,7 @@ class VehicleNode:
         state = self.autopilot.state
         if not state.connected:
             if self.mode != VehicleMode.AUTOPILOT_LOST and self.mode != VehicleMode.CONNECTING:
+                self._lost_airborne = self.mode in AIRBORNE
                 self.active = None
                 self._set_mode(VehicleMode.AUTOPILOT_LOST, "autopilot link lost; reconnecting")
             return
@@ -290,8 +292,17 @@ class VehicleNode:
                 )
             elif state.armed:
                 self._set_mode(VehicleMode.ARMED, "autopilot link up, armed")
+            elif self._lost_airborne and not state.in_air:
+                # Lost in the air, back disarmed on the ground: it rebooted (or crashed, or
+                # landed on its own). It stays as it is until the ground station starts again.
+                self._set_mode(
+                    VehicleMode.IDLE,
+                    "autopilot link up: the autopilot is disarmed on the ground, though it was "
+                    "lost in the air (restarted?); nothing resumed",
+                )
             else:
                 self._set_mode(VehicleMode.IDLE, "autopilot link up")
+            self._lost_airborne = False
             return
 
         if self.mode in (VehicleMode.IDLE, VehicleMode.ARMED) and state.armed and state.in_air:
@@ -324,10 +335,17 @@ class VehicleNode:
 
         # The autopilot left offboard on its own (its failsafe, RC, another client).
         offboard_modes = (VehicleMode.HOVER, VehicleMode.TRACKING)
-        if self.mode in offboard_modes and self.autopilot.offboard_active:
-            if state.flight_mode_name != "OFFBOARD" and self.autopilot.offboard_settled:
+        # HOVER and TRACKING are entered with offboard started, so offboard inactive here means
+        # the autopilot left it (the link drops it once OFFBOARD was shown); before OFFBOARD was
+        # first shown, the mode is that of a heartbeat sent before the switch.
+        if self.mode in offboard_modes:
+            left = not self.autopilot.offboard_active or (
+                state.flight_mode_name != "OFFBOARD" and self.autopilot.offboard_settled
+            )
+            if left:
                 self._offboard_lost_since = min(self._offboard_lost_since, now)
                 if now - self._offboard_lost_since > 1.0:
+                    self._offboard_lost_since = math.inf
                     self.active = None
                     self.counters["failsafe_events"] += 1
                     self._set_mode(

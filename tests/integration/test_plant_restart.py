@@ -16,7 +16,7 @@ import pytest
 
 from tests.integration.test_failsafes import LONG_MISSION
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration]
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -54,6 +54,8 @@ def test_plant_restarted_mid_trajectory_is_reported_and_never_flown(tmp_path: Pa
     assert fault["result"] == "ok", fault
     effects = fault["vehicles"]["1"]
     assert effects["speed_at_fault_m_s"] > 0.3  # it was moving when its autopilot died
+    # The fresh plant's HOLD on the ground is no failsafe hold of the one that flew.
+    assert "hold_after_s" not in effects and "disarmed_after_s" not in effects, effects
     vehicle = [e for e in effects["transitions"] if e["source"] == "vehicle"]
     lost = next(e for e in vehicle if e["mode"] == "AUTOPILOT_LOST")
     assert lost["after_s"] <= 6.0  # MAVSDK: 3 s without a HEARTBEAT
@@ -61,12 +63,14 @@ def test_plant_restarted_mid_trajectory_is_reported_and_never_flown(tmp_path: Pa
     # takes control of it.
     after = [e for e in vehicle if e["after_s"] > lost["after_s"]]
     assert after and after[-1]["mode"] == "IDLE", vehicle
+    assert "disarmed on the ground" in after[-1]["reason"] and "restarted" in after[-1]["reason"]
     assert not any(
         e["mode"] in ("TAKING_OFF", "HOVER", "TRACKING", "ARMED", "HOLD") for e in after
     ), vehicle
     fresh = fault["fresh_plant"]
     assert fresh["plant_start"] == 1
-    assert fresh["1"]["up_after_s"] is not None and fresh["1"]["up_after_s"] < 30.0
+    # Down 4 s (the default down_s), then sim_link's start-up.
+    assert fresh["1"]["up_after_s"] is not None and 4.0 <= fresh["1"]["up_after_s"] < 30.0
     assert not fresh["1"]["armed"], fresh
     assert fresh["1"]["modes"] == ["HOLD"], fresh  # PX4's mode on the ground, never offboard
     assert fresh["1"]["max_speed_m_s"] < 0.05 and fresh["1"]["max_height_m"] < 0.05, fresh

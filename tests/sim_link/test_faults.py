@@ -39,6 +39,7 @@ def test_spec_grammar_parses_every_kind() -> None:
         6,
     )
     assert parse_fault("kill:plant").target == "plant"
+    assert parse_fault("restart:plant,down_s=5").values == {"down_s": 5.0}
 
 
 @pytest.mark.parametrize(
@@ -56,6 +57,8 @@ def test_spec_grammar_parses_every_kind() -> None:
         ("kill:groundstation,vehicle=1", "takes no other keys"),
         ("kill", "needs groundstation or plant or vehicle=N"),
         ("restart", "needs plant or vehicle=N"),
+        ("restart:vehicle=1,down_s=2", "down_s is for restart:plant only"),
+        ("restart:plant,down_s=-1", "down_s must be in [0, 600]"),
         ("link:vehicle=1,loss=1,loss=2", "loss given twice"),
     ],
 )
