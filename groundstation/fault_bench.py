@@ -420,12 +420,17 @@ def bench_link_faults(
     """The mission clean, then with ``loss_pct`` % loss and ``latency_ms`` on every offboard
     link from the first arm; residual swing of both and their ratio (target <= 2)."""
     fault = f"link:vehicle={{id}},loss={loss_pct:g},latency_ms={latency_ms:g}@t=0"
+    # The clean run gets an empty link fault: the same witnesses (event log, observer) as the
+    # faulty one, and the plant's setpoint timing of both.
+    no_fault = "link:vehicle={id}@t=0"
     runs: dict[str, dict[str, Any]] = {}
+    load_average = {"start": round(os.getloadavg()[0], 2)}
     with _progress() as progress:
         task = progress.add_task("missions (clean, faulty)", total=2)
-        for name, faults in (("clean", []), ("faulty", [fault.format(id=1)])):
+        for name, faults in (("clean", [no_fault.format(id=1)]), ("faulty", [fault.format(id=1)])):
             runs[name] = _sitl_json(mission, faults)
             progress.advance(task)
+    load_average["end"] = round(os.getloadavg()[0], 2)
 
     def vehicle(run: dict[str, Any]) -> dict[str, Any]:
         return (run.get("vehicles") or [{}])[0]
@@ -451,9 +456,32 @@ def bench_link_faults(
         "tracking_rms_m_clean": clean.get("tracking_rms_m"),
         "tracking_rms_m_faulty": faulty.get("tracking_rms_m"),
         "mavlink_lost": runs["faulty"].get("data_lost", {}).get("mavlink"),
+        "link_latency_ms_faulty": faulty.get("link_latency_ms"),
+        "lookahead_ms_faulty": faulty.get("lookahead_ms"),
+        # Setpoint arrival at the plant: gaps beyond the loss show a stalled vehicle process
+        # (CPU contention), which no link fix can help.
+        "setpoint_timing": {name: _setpoint_timing(run) for name, run in runs.items()},
+        "load_average_1min": load_average,
         "errors": {k: v.get("error") for k, v in runs.items() if v.get("error")},
         "targets": {"faulty_ok": True, "residual_swing_ratio": 2.0},
     }
+
+
+def _setpoint_timing(run: dict[str, Any]) -> dict[str, Any] | None:
+    """Vehicle 1's setpoint periods at the plant, from its event log's stop record."""
+    logs = run.get("logs")
+    path = Path(logs) / "plant_events.jsonl" if isinstance(logs, str) else None
+    if path is None or not path.exists():
+        return None
+    for line in reversed(path.read_text().splitlines()):
+        try:
+            event = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if event.get("event") == "stop":
+            vehicles = event.get("stats", {}).get("vehicles") or [{}]
+            return dict(vehicles[0].get("setpoint_timing") or {}) or None
+    return None
 
 
 def _sitl_json(mission: str, faults: list[str]) -> dict[str, Any]:

@@ -84,7 +84,10 @@ class Observer:
             with contextlib.suppress(Exception):
                 sub.undeclare()
         if not self._session.is_closed():
-            self._session.close()
+            # A peer on a stalled link can hold the close past Zenoh's timeout; a witness must
+            # not turn that into a failed run.
+            with contextlib.suppress(zenoh.ZError):
+                self._session.close()
 
     # Zenoh threads: decode, record, return.
     def _on_status(self, sample: zenoh.Sample) -> None:
