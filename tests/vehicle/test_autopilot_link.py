@@ -66,7 +66,7 @@ class SimLink:
     START_LINE = "sim_link: 1 vehicle(s)"
     STOP_PREFIX = "sim_link: stopped at"
 
-    def __init__(self, base_port: int) -> None:
+    def __init__(self, base_port: int, *extra_args: str) -> None:
         self.mavsdk_port = base_port  # the sim sends its offboard link here
         args = [
             sys.executable,
@@ -80,6 +80,7 @@ class SimLink:
             str(base_port + 2),
             "--gcs-port",
             str(base_port + 3),
+            *extra_args,
         ]
         self.lines: list[str] = []
         self._cond = threading.Condition()
@@ -149,12 +150,12 @@ class SimLink:
 
 
 @pytest.fixture
-def sims() -> Iterator[Callable[[int], SimLink]]:
-    """``start(base_port)`` -> a started SimLink; all are stopped at teardown."""
+def sims() -> Iterator[Callable[..., SimLink]]:
+    """``start(base_port, *sim_link_args)`` -> a started SimLink; all are stopped at teardown."""
     started: list[SimLink] = []
 
-    def start(base_port: int) -> SimLink:
-        sim = SimLink(base_port)
+    def start(base_port: int, *extra_args: str) -> SimLink:
+        sim = SimLink(base_port, *extra_args)
         started.append(sim)
         sim.wait_started()
         return sim
@@ -405,3 +406,26 @@ def test_link_loss_and_reconnect_without_resuming_offboard(
     # MAVSDK's own 20 Hz re-streaming was stopped at the loss: nothing reached the new sim.
     counters = result["second"].final_stats()["vehicles"][0]["counters"]
     assert counters["offboard_setpoints"] == 0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_link_latency_is_measured_with_timesync(sims: Callable[..., SimLink]) -> None:
+    """Half the TIMESYNC round trip: ~0 on loopback, the injected 40 ms with a link fault that
+    delays every datagram of the offboard link both ways (sim_link's clock, not ours)."""
+    clean = sims(free_port_block(4))
+    slow = sims(free_port_block(4), "--fault", "link:vehicle=1,latency_ms=40")
+
+    async def measure(sim: SimLink) -> tuple[float, int]:
+        async with AutopilotLink(
+            f"udpin://0.0.0.0:{sim.mavsdk_port}", discovery_timeout_s=60.0
+        ) as link:
+            deadline = time.monotonic() + 15.0
+            while link.latency.answered < 10 and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
+            return link.state.link_latency_s, link.latency.answered
+
+    latency, answered = run(measure(clean), 60.0)
+    assert answered >= 10 and 0.0 <= latency < 0.01, (latency, answered)
+    latency, answered = run(measure(slow), 60.0)
+    assert answered >= 10 and latency == pytest.approx(0.040, abs=0.008), (latency, answered)
