@@ -91,6 +91,12 @@ _IN_AIR = {LandedState.IN_AIR, LandedState.TAKING_OFF, LandedState.LANDING}
 _DENIED = {"COMMAND_DENIED", "COMMAND_DENIED_LANDED_STATE_UNKNOWN", "COMMAND_DENIED_NOT_LANDED"}
 _NO_ANSWER = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
 _LINK_HINT = "check the MAVLink link (URL, port, cable) and that the autopilot is running"
+# HEARTBEAT rate asked of the autopilot (PX4: 1 Hz by default). MAVSDK calls the link lost
+# after 3 s without one; at 1 Hz, three lost in a row do that (0.8 % per heartbeat at 20 %
+# loss), at 5 Hz fifteen. Re-asked every HEARTBEAT_REQUEST_PERIOD_S: the request can be lost too.
+HEARTBEAT_RATE_HZ = 5.0
+HEARTBEAT_REQUEST_PERIOD_S = 5.0
+_MAV_CMD_SET_MESSAGE_INTERVAL = 511
 # MAVSDK stops re-streaming setpoints if the autopilot does not show OFFBOARD this long after
 # start() (its watchdog); so do we.
 _OFFBOARD_CONFIRM_S = 3.0
@@ -685,18 +691,24 @@ class AutopilotLink:
         self._tasks.append(loop.create_task(self._probe_latency(), name="autopilot-latency"))
 
     async def _probe_latency(self) -> None:
-        """TIMESYNC requests at PROBE_PERIOD_S; ``_on_timesync`` times their answers."""
+        """TIMESYNC requests at PROBE_PERIOD_S; ``_on_timesync`` times their answers. Also asks
+        for HEARTBEAT at HEARTBEAT_RATE_HZ now and then."""
         direct = self._direct
         plugin = getattr(direct, "_plugin", None)
         if plugin is None:
             return
+        next_heartbeat_request = 0.0
         while True:
             await asyncio.sleep(PROBE_PERIOD_S)
             now_ns = time.monotonic_ns()
             with self._latency_lock:
                 self.state.link_latency_s = self.latency.one_way_s(now_ns)
             if not self.state.connected:
+                next_heartbeat_request = 0.0  # ask again once it is back (maybe rebooted)
                 continue
+            if time.monotonic() >= next_heartbeat_request:
+                next_heartbeat_request = time.monotonic() + HEARTBEAT_REQUEST_PERIOD_S
+                self._request_heartbeat_rate(plugin)
             with self._latency_lock:
                 ts1 = self.latency.request(now_ns)
             fields = {"tc1": 0, "ts1": ts1, "target_system": self._system_id, "target_component": 1}
@@ -814,6 +826,31 @@ class AutopilotLink:
 
     def _on_health(self, health: Any) -> None:
         self.state.health_ok = bool(health.is_local_position_ok and health.is_armable)
+
+    def _request_heartbeat_rate(self, plugin: Any) -> None:
+        fields = {
+            "target_system": self._system_id,
+            "target_component": 1,
+            "command": _MAV_CMD_SET_MESSAGE_INTERVAL,
+            "confirmation": 0,
+            "param1": 0.0,  # HEARTBEAT
+            "param2": 1e6 / HEARTBEAT_RATE_HZ,  # interval, us
+            "param3": 0.0,
+            "param4": 0.0,
+            "param5": 0.0,
+            "param6": 0.0,
+            "param7": 0.0,
+        }
+        message = MavlinkMessage(
+            message_name="COMMAND_LONG",
+            target_system_id=self._system_id,
+            target_component_id=1,
+            fields_json=json.dumps(fields),
+        )
+        try:
+            plugin.send_message(message)  # its answer goes to MAVSDK, which did not ask: fine
+        except Exception as error:
+            log.debug("HEARTBEAT rate request not sent: %s", error)
 
     def _on_timesync(self, message: Any) -> None:
         if message.system_id != self._system_id:
