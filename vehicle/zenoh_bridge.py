@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -114,7 +115,16 @@ class VehicleBridge:
             # Already gone with the session, perhaps; closing must not fail.
             with contextlib.suppress(Exception):
                 entity.undeclare()
-        self._session.close()
+        try:
+            self._session.close()
+        except zenoh.ZError as error:
+            # On a cut or stalled link the close can time out: the session is gone either way,
+            # and the vehicle's shutdown must not turn into a failure for it.
+            print(
+                f"vehicle {self.vehicle_id}: Zenoh session closed uncleanly: {error}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     # Zenoh threads: record and return at once.
     def _on_groundstation_liveliness(self, sample: zenoh.Sample) -> None:

@@ -38,7 +38,9 @@ from vehicle.interface import Keys
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]
-LOSS_PCT = 60  # per packet, each direction: a Wi-Fi link at the edge of its range
+# Per packet, each direction: a Wi-Fi link at the edge of its range. At 60 % TCP still got the
+# heartbeat through often enough in some runs that the vehicle never went silent for 1 s.
+LOSS_PCT = 90
 
 
 def _nft(namespace: str, script: str) -> None:
@@ -150,27 +152,39 @@ def test_zenoh_link_degraded_mid_trajectory_holds_lands_and_keeps_what_arrived(
         transitions, _ = observer.snapshot()
         held = next(t for t in transitions if t.mode == "HOLD" and t.unix_s > degraded)
         assert held.failsafe == "groundstation_lost", held
-        assert wait_until(lambda: first("LANDING") is not None, 30.0), story()
-        # The plant's own LAND is when it started down (the vehicle's LANDING status follows
-        # once its MAVSDK calls return, seconds later on this link).
-        plant.read()
-        landing = next(
-            (m["unix_s"] for m in plant.modes(1) if m["mode"] == "LAND" and m["unix_s"] > hold),
-            None,
-        )
-        assert landing is not None, plant.modes(1)
+
+        # The plant is the witness of the landing: the vehicle's own status shares its Zenoh
+        # session with the stalled link, and reached the observer seconds late or not at all.
+        def plant_landed_after(t: float) -> float | None:
+            plant.read()
+            return next(
+                (m["unix_s"] for m in plant.modes(1) if m["mode"] == "LAND" and m["unix_s"] > t),
+                None,
+            )
+
+        assert wait_until(lambda: plant_landed_after(hold) is not None, 30.0), story()
+        landing = plant_landed_after(hold)
+        assert landing is not None
         transitions, _ = observer.snapshot()
         between = [t for t in transitions if degraded < t.unix_s < landing]
         # Through a link that still passes a packet now and then, the ground station can get a
         # command through (its land, or a hold that ends the failsafe until the vehicle loses
         # it again). Nothing but holding and hovering until the landing, which comes at the
         # latest the vehicle's delay (5 s) after its last failsafe hold.
-        assert {t.mode for t in between} <= {"TRACKING", "HOVER", "HOLD"}, story()
+        assert {t.mode for t in between} <= {"TRACKING", "HOVER", "HOLD", "LANDING"}, story()
         last_hold = max(
             t.unix_s for t in between if t.mode == "HOLD" and t.failsafe == "groundstation_lost"
         )
         assert landing - last_hold <= 5.5, story()
-        assert wait_until(lambda: first("IDLE") is not None, 30.0)
+
+        def settled() -> bool:
+            plant.read()
+            return plant.settled([1])
+
+        assert wait_until(settled, 60.0), [  # down and disarmed
+            (round(m["unix_s"] - degraded, 2), m["mode"], m["armed"], m["landed"])
+            for m in plant.modes(1)
+        ]
         assert _dropped(namespace) > 0  # the loss really acted on the link
         plant.read()
         times, positions, velocities = plant.poses(1)
