@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from groundstation.link import FleetLink, GroundZenohSettings, TelemetryRecord
-from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn
+from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn, wait_plant_ready
 from vehicle.interface import Command, CommandKind, Keys, VehicleMode
 
 
@@ -98,6 +98,7 @@ def bench_link(
             logs,
         )
         processes.append(sim)
+        wait_plant_ready(sim, 600.0)
         for i in range(vehicles):
             processes.append(
                 spawn(

@@ -3,9 +3,13 @@
 The SPEC grammar is sim_link's (``sim_link.faults``); ``@t=`` counts from the moment the first
 vehicle arms (the plant's event log says when), so a time lands at the same point of the
 mission however long the processes took to start. Plant faults (link, motor, cog, gust) go to
-sim_link's fault port; process faults are the launcher's: ``kill:groundstation`` and
-``kill:vehicle=N`` SIGKILL the process group (a crash, no clean shutdown), ``restart:vehicle=N``
-starts that vehicle process again.
+sim_link's fault port; process faults are the launcher's: ``kill:groundstation``,
+``kill:vehicle=N`` and ``kill:plant`` SIGKILL the process group (a crash, no clean shutdown),
+``restart:vehicle=N`` starts that vehicle process again, ``restart:plant`` starts a fresh
+sim_link on the same ports (killing the running one first and keeping it down ``down_s``, 4 s
+by default: a crash and a reboot). A fresh plant
+has every vehicle disarmed on the ground; its event log is a new file that the report reads
+after the first.
 
 What happened comes from two witnesses that no fault can silence: sim_link's event log (true
 flight modes and 20 Hz poses of the plant) and a passive Zenoh observer (no liveliness token,
@@ -35,6 +39,9 @@ from groundstation.processes import Child
 from sim_link.faults import FaultKind, FaultSpec, parse_fault
 from vehicle.interface import Keys, MessageError, Status, Telemetry
 
+# A restarted plant stays down this long (s) by default: a PX4 reboot takes seconds, longer
+# than MAVSDK's 3 s without a HEARTBEAT, so the vehicle sees its autopilot go.
+RESTART_DOWN_S = 4.0
 SETTLE_TIMEOUT_S = 90.0  # after the ground station is gone: wait this long for every landing
 
 
@@ -77,7 +84,10 @@ class Observer:
             with contextlib.suppress(Exception):
                 sub.undeclare()
         if not self._session.is_closed():
-            self._session.close()
+            # A peer on a stalled link can hold the close past Zenoh's timeout; a witness must
+            # not turn that into a failed run.
+            with contextlib.suppress(zenoh.ZError):
+                self._session.close()
 
     # Zenoh threads: decode, record, return.
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -110,25 +120,38 @@ class Observer:
 
 @dataclass
 class PlantLog:
-    """sim_link's event log, read incrementally."""
+    """sim_link's event log, read incrementally; after a plant restart, one file per plant
+    process (``add``), read in order. Each event carries ``plant_start`` (0: the first)."""
 
     path: Path
     events: list[dict[str, Any]] = field(default_factory=list)
-    _offset: int = 0
-    _partial: str = ""
+    _paths: list[Path] = field(default_factory=list)
+    _offsets: dict[Path, int] = field(default_factory=dict)
+    _partial: dict[Path, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._paths.append(self.path)
+
+    def add(self, path: Path) -> None:
+        """The log of a restarted plant."""
+        self.read()
+        self._paths.append(path)
 
     def read(self) -> None:
-        if not self.path.exists():
-            return
-        with self.path.open() as handle:
-            handle.seek(self._offset)
-            text = handle.read()
-            self._offset = handle.tell()
-        lines = (self._partial + text).split("\n")
-        self._partial = lines.pop()
-        for line in lines:
-            with contextlib.suppress(json.JSONDecodeError):
-                self.events.append(json.loads(line))
+        for index, path in enumerate(self._paths):
+            if not path.exists():
+                continue
+            with path.open() as handle:
+                handle.seek(self._offsets.get(path, 0))
+                text = handle.read()
+                self._offsets[path] = handle.tell()
+            lines = (self._partial.get(path, "") + text).split("\n")
+            self._partial[path] = lines.pop()
+            for line in lines:
+                with contextlib.suppress(json.JSONDecodeError):
+                    event = json.loads(line)
+                    event["plant_start"] = index
+                    self.events.append(event)
 
     def first_arm_unix_s(self) -> float | None:
         for event in self.events:
@@ -181,6 +204,7 @@ class FaultRun:
         self.plant = PlantLog(events_path)
         self.observer = Observer(keys or Keys(), observer_endpoint)
         self.killed: set[str] = set()
+        self._plant_due: tuple[float, Callable[[], tuple[Child, Path]]] | None = None
         self.station_gone_unix_s: float | None = None
         self.anchor_unix_s: float | None = None
 
@@ -191,9 +215,20 @@ class FaultRun:
     def station_killed(self) -> bool:
         return "groundstation" in self.killed
 
-    def poll(self, children: dict[str, Child], respawn_vehicle: Callable[[int], Child]) -> None:
-        """Read the plant log; apply every fault that is due."""
+    def poll(
+        self,
+        children: dict[str, Child],
+        respawn_vehicle: Callable[[int], Child],
+        respawn_plant: Callable[[], tuple[Child, Path]] | None = None,
+    ) -> None:
+        """Read the plant log; apply every fault that is due. ``respawn_plant`` starts a fresh
+        sim_link and returns it with the path of its event log."""
         self.plant.read()
+        if self._plant_due is not None and time.time() >= self._plant_due[0]:
+            respawn, self._plant_due = self._plant_due[1], None
+            children["sim_link"], events_path = respawn()
+            self.plant.add(events_path)
+            self.killed.discard("sim_link")
         if self.anchor_unix_s is None:
             self.anchor_unix_s = self.plant.first_arm_unix_s()
             if self.anchor_unix_s is None:
@@ -204,19 +239,38 @@ class FaultRun:
             if time.time() < self.anchor_unix_s + (fault.spec.at_s or 0.0):
                 break
             fault.applied_unix_s = time.time()
-            fault.result = self._apply(fault.spec, children, respawn_vehicle)
+            fault.result = self._apply(fault.spec, children, respawn_vehicle, respawn_plant)
 
     def _apply(
         self,
         spec: FaultSpec,
         children: dict[str, Child],
         respawn_vehicle: Callable[[int], Child],
+        respawn_plant: Callable[[], tuple[Child, Path]] | None = None,
     ) -> str:
         if spec.kind.in_plant:
+            if "sim_link" in self.killed:
+                return "error: sim_link is not running"
             return _send_to_plant(self.fault_port, spec.without_time())
-        name = "groundstation" if spec.target == "groundstation" else f"vehicle {spec.vehicle_id}"
+        name = {"groundstation": "groundstation", "plant": "sim_link"}.get(
+            spec.target, f"vehicle {spec.vehicle_id}"
+        )
+        if spec.kind == FaultKind.RESTART and spec.target == "plant":
+            if respawn_plant is None:
+                return "error: this launcher cannot restart the plant"
+            child = children.get(name)
+            self.killed.add(name)
+            if child is not None and child.popen.poll() is None:
+                with contextlib.suppress(ProcessLookupError):  # a crash first, then the reboot
+                    os.killpg(child.popen.pid, signal.SIGKILL)
+                child.popen.wait()
+            self._plant_due = (time.time() + spec.get("down_s", RESTART_DOWN_S), respawn_plant)
+            return "ok"
         if spec.kind == FaultKind.KILL:
             child = children.get(name)
+            if name == "sim_link" and self._plant_due is not None:
+                self._plant_due = None  # killed again before its reboot: it stays down
+                return "ok"
             if child is None or child.popen.poll() is not None:
                 return f"error: {name} is not running"
             self.killed.add(name)
@@ -241,12 +295,35 @@ class FaultRun:
             self.station_gone_unix_s = now
         self.plant.read()
         timed_out = now - self.station_gone_unix_s > SETTLE_TIMEOUT_S
-        if self.plant.settled(self.vehicle_ids) or timed_out:
+        if (self.plant.settled(self.vehicle_ids) and self._reconnected()) or timed_out:
             for fault in self.faults:
                 if fault.applied_unix_s is None:
                     fault.result = "not applied: the run ended first"
             return True
         return False
+
+    def _reconnected(self) -> bool:
+        """After a plant restart: the fresh plant is up and every vehicle process has said what
+        it found there (a status other than the lost link), so the report shows it."""
+        restarts = [
+            f.applied_unix_s
+            for f in self.faults
+            if f.spec.kind == FaultKind.RESTART
+            and f.spec.target == "plant"
+            and f.applied_unix_s is not None
+        ]
+        if not restarts:
+            return True
+        if self._plant_due is not None:
+            return False
+        transitions, _ = self.observer.snapshot()
+        for vehicle_id in self.vehicle_ids:
+            after = [
+                t for t in transitions if t.vehicle_id == vehicle_id and t.unix_s > restarts[-1]
+            ]
+            if not after or after[-1].mode in ("AUTOPILOT_LOST", "CONNECTING"):
+                return False
+        return True
 
     def report(self, recording_path: Path | None) -> dict[str, Any]:
         """The ``faults`` and ``data_lost`` parts of the launcher's summary."""
@@ -270,6 +347,8 @@ class FaultRun:
             entry["vehicles"] = {
                 str(v): self._vehicle_effects(v, start, end, transitions) for v in targets
             }
+            if fault.spec.kind == FaultKind.RESTART and fault.spec.target == "plant":
+                entry["fresh_plant"] = self._fresh_plant(start)
             entries.append(entry)
         data_lost: dict[str, Any] = {"mavlink": self.plant.link_stats()}
         cut = next(
@@ -289,6 +368,36 @@ class FaultRun:
             "data_lost": data_lost,
         }
 
+    def _fresh_plant(self, start: float) -> dict[str, Any]:
+        """What each vehicle of the plant started at ``start`` did: armed at all, how fast and
+        how high it went (a fresh plant is on the ground; nothing may fly it without a new
+        start from the ground station)."""
+        index = max(
+            (e["plant_start"] for e in self.plant.events if e["unix_s"] >= start), default=0
+        )
+        out: dict[str, Any] = {"plant_start": index}
+        for vehicle_id in self.vehicle_ids:
+            own = [
+                e
+                for e in self.plant.events
+                if e.get("plant_start") == index and e.get("vehicle") == vehicle_id
+            ]
+            modes = [e for e in own if e["event"] == "mode"]
+            poses = [e for e in own if e["event"] == "pose"]
+            out[str(vehicle_id)] = {
+                "up_after_s": round(own[0]["unix_s"] - start, 3) if own else None,
+                "armed": any(m["armed"] for m in modes),
+                "modes": sorted({m["mode"] for m in modes}),
+                "max_speed_m_s": round(
+                    max((float(np.linalg.norm(p["velocity_ned_m_s"])) for p in poses), default=0.0),
+                    3,
+                ),
+                "max_height_m": round(
+                    max((-float(p["position_ned_m"][2]) for p in poses), default=0.0), 3
+                ),
+            }
+        return out
+
     def _vehicle_effects(
         self, vehicle_id: int, start: float, end: float, transitions: list[VehicleTransition]
     ) -> dict[str, Any]:
@@ -305,6 +414,7 @@ class FaultRun:
                         "landed": mode["landed"],
                         "failsafe": mode["failsafe"],
                         "after_s": round(mode["unix_s"] - start, 3),
+                        **({"plant_start": mode["plant_start"]} if mode["plant_start"] else {}),
                     }
                 )
         for t in transitions:
@@ -320,6 +430,12 @@ class FaultRun:
                 )
         events.sort(key=lambda e: e["after_s"])
         result: dict[str, Any] = {"transitions": events}
+        # The hold, landing and disarm of the plant that was flying at the fault; a fresh plant
+        # after a restart starts in HOLD, disarmed, on the ground, which is none of these.
+        current = max(
+            (e["plant_start"] for e in self.plant.events if e["unix_s"] <= start), default=0
+        )
+        own = [e for e in events if e.get("plant_start", 0) <= current]
         times, positions, velocities = self.plant.poses(vehicle_id)
         if times.size:
             at = int(np.argmin(np.abs(times - start)))
@@ -327,13 +443,13 @@ class FaultRun:
             result["speed_at_fault_m_s"] = round(float(np.linalg.norm(velocities[at])), 3)
         # The hold: from the first HOLD (vehicle process or plant) to the first landing, which
         # may come after a later fault (a restart, say).
-        hold = next((e for e in events if e["mode"] == "HOLD"), None)
+        hold = next((e for e in own if e["mode"] == "HOLD"), None)
         if hold is not None:
             hold_t = start + hold["after_s"]
             landings = [
                 m["unix_s"]
                 for m in self.plant.modes(vehicle_id)
-                if m["mode"] == "LAND" and m["unix_s"] >= hold_t
+                if m["mode"] == "LAND" and m["unix_s"] >= hold_t and m["plant_start"] <= current
             ] + [
                 t.unix_s
                 for t in transitions
@@ -350,7 +466,7 @@ class FaultRun:
                 result["hold_duration_s"] = round(float(min(land_t, times.max()) - hold_t), 3)
             if land is not None:
                 result["land_after_s"] = land["after_s"]
-        down = next((e for e in events if e["source"] == "plant" and not e["armed"]), None)
+        down = next((e for e in own if e["source"] == "plant" and not e["armed"]), None)
         if down is not None:
             result["disarmed_after_s"] = down["after_s"]
         return result

@@ -131,7 +131,7 @@ def wait_plant_ready(child: Child, timeout_s: float) -> None:
         if not noted and waited > PLANT_COMPILE_NOTE_AFTER_S:
             noted = True
             print(
-                f"loadlift sitl: {child.name} is compiling the plant (the first run on this "
+                f"loadlift: {child.name} is compiling the plant (the first run on this "
                 "machine takes about a minute; later runs load it from the cache)",
                 file=sys.stderr,
                 flush=True,

@@ -26,7 +26,7 @@ import numpy as np
 from groundstation.fleet import Fleet, FleetError
 from groundstation.learning.agent import Observation
 from groundstation.link import FleetLink, GroundZenohSettings, TelemetryRecord
-from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn
+from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn, wait_plant_ready
 from vehicle.interface import (
     Command,
     CommandKind,
@@ -103,6 +103,7 @@ class OnlineStack:
                 self.logs,
             )
         )
+        wait_plant_ready(self.children[-1], 600.0)
         self.children.append(
             spawn(
                 f"vehicle {VEHICLE_ID}",
