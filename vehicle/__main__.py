@@ -28,6 +28,16 @@ def _floats(count: int):  # type: ignore[no-untyped-def]
     return parse
 
 
+class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default unless its help already says it or there is none (None)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or action.required or "default" in text.lower():
+            return text
+        return super()._get_help_string(action) or text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m vehicle",
@@ -36,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
             "offboard, takes commands and trajectories from the ground station over Zenoh, and "
             "publishes telemetry. Only --autopilot differs between the plant and real PX4."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsFormatter,
     )
     parser.add_argument(
         "--id",
@@ -67,7 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="endpoint to connect to (repeatable; default tcp/127.0.0.1:7447, "
         "where the ground station listens)",
     )
-    parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
+    parser.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on as well (repeatable), e.g. for a ground station that connects",
+    )
     parser.add_argument("--prefix", default="loadlift", help="Zenoh key prefix")
     parser.add_argument("--fleet", default="default", help="fleet name in the keys")
     parser.add_argument(
@@ -77,7 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="offboard setpoint rate, 1-250 (default %(default)s; on a lossy link a lost "
         "setpoint is replaced one period later)",
     )
-    parser.add_argument("--telemetry-rate-hz", type=float, default=50.0)
+    parser.add_argument(
+        "--telemetry-rate-hz", type=float, default=50.0, help="telemetry to the ground, 1-250"
+    )
     parser.add_argument(
         "--max-latency-lookahead-s",
         type=float,
@@ -96,15 +114,36 @@ def build_parser() -> argparse.ArgumentParser:
         default=AttitudeGains().hover_thrust,
         help="normalized hover thrust for --attitude-mode (PX4 MPC_THR_HOVER)",
     )
-    parser.add_argument("--max-speed-m-s", type=float, default=Limits().max_speed_m_s)
     parser.add_argument(
-        "--max-acceleration-m-s2", type=float, default=Limits().max_acceleration_m_s2
+        "--max-speed-m-s",
+        type=float,
+        default=Limits().max_speed_m_s,
+        help="trajectories faster than this are refused; setpoints are clamped to it",
     )
     parser.add_argument(
-        "--max-tilt-deg", type=float, default=round(math.degrees(Limits().max_tilt_rad), 3)
+        "--max-acceleration-m-s2",
+        type=float,
+        default=Limits().max_acceleration_m_s2,
+        help="trajectories accelerating harder are refused; setpoints are clamped to it",
     )
-    parser.add_argument("--min-altitude-m", type=float, default=Limits().min_altitude_m)
-    parser.add_argument("--max-altitude-m", type=float, default=Limits().max_altitude_m)
+    parser.add_argument(
+        "--max-tilt-deg",
+        type=float,
+        default=round(math.degrees(Limits().max_tilt_rad), 3),
+        help="tilt limit of the vehicle's own attitude commands (--attitude-mode)",
+    )
+    parser.add_argument(
+        "--min-altitude-m",
+        type=float,
+        default=Limits().min_altitude_m,
+        help="geofence floor: lowest altitude above home (take-offs and trajectories)",
+    )
+    parser.add_argument(
+        "--max-altitude-m",
+        type=float,
+        default=Limits().max_altitude_m,
+        help="geofence ceiling: highest altitude above home (take-offs and trajectories)",
+    )
     parser.add_argument(
         "--geofence-m",
         type=_floats(4),
