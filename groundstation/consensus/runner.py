@@ -25,7 +25,7 @@ from groundstation.fleet import Fleet, FleetError
 from groundstation.link import FleetLink
 from groundstation.mission import Mission
 from groundstation.planning.dispatch import shifted
-from groundstation.planning.evaluate import RESIDUAL_WINDOW_S
+from groundstation.planning.evaluate import RESIDUAL_WINDOW_S, sample_trajectory
 from groundstation.runner import (
     Progress,
     ProgressRefresher,
@@ -159,6 +159,13 @@ def _track(link: FleetLink, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
     return t, p
 
 
+def peak_acceleration_m_s2(trajectory: Trajectory, sample_period_s: float = 0.01) -> float:
+    """The largest acceleration magnitude along ``trajectory``."""
+    t = np.arange(0.0, trajectory.duration_s + sample_period_s, sample_period_s)
+    _, _, acceleration = sample_trajectory(trajectory, t)
+    return float(np.max(np.linalg.norm(acceleration, axis=1)))
+
+
 def run_consensus_mission(
     mission: Mission,
     link: FleetLink,
@@ -208,6 +215,7 @@ def run_consensus_mission(
         predicted[2] -= mission.trajectory.altitude_m
         trajectory = plan(mission, predicted, spec.leader_id)
         check_limits(trajectory, mission.limits, spec.leader_id)
+        leader_peak = peak_acceleration_m_s2(trajectory)
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
         progress.phase = "waiting for the load to settle"
@@ -310,11 +318,22 @@ def run_consensus_mission(
             summary["targets"]["payload_residual<=0.05x_cubic"] = bool(
                 ratio is not None and ratio <= 0.05
             )
+        warnings = []
         if unsettled:
-            summary["warnings"] = [
+            warnings.append(
                 f"the load still swung more than {PAYLOAD_SETTLED_DEG if shared else 0.3} deg "
                 "when the move started; the residual swing includes it"
-            ]
+            )
+        if not (spec.s2_m_s2 > leader_peak and spec.s1_m_s2 > spec.s2_m_s2 + leader_peak):
+            # Eq. 7.4 synchronizes only if s2 > a_max and s1 > s2 + a_max for the leader's
+            # real acceleration, not only the declared leader_max_acceleration_m_s2.
+            warnings.append(
+                f"the leader's trajectory peaks at {leader_peak:.2f} m/s^2: the gain conditions "
+                f"s2 > a_max, s1 > s2 + a_max do not hold for it (s1 {spec.s1_m_s2}, "
+                f"s2 {spec.s2_m_s2}); followers may not keep up"
+            )
+        if warnings:
+            summary["warnings"] = warnings
     except (FleetError, ValueError, RuntimeError) as error:
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
         progress.phase = "failed; landing"

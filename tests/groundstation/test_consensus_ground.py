@@ -212,3 +212,12 @@ def test_shared_payload_mission_offsets_must_be_the_ring() -> None:
     data["trajectory"]["method"] = "dp"
     with pytest.raises(MissionError, match=r"trajectory\.method: with plant\.load shared"):
         parse_mission(data, "bad.toml")
+
+
+def test_the_leaders_peak_acceleration_is_measured_along_its_trajectory() -> None:
+    from groundstation.consensus.runner import peak_acceleration_m_s2
+    from groundstation.planning.cubic import cubic_chain
+
+    # The cubic's acceleration is largest at its ends: 6 d / T^2 = 0.75 m/s^2 for 2 m in 4 s.
+    trajectory = cubic_chain((0.0, 0.0, -1.5), [(2.0, 0.0, -1.5)], 4.0)
+    assert peak_acceleration_m_s2(trajectory) == pytest.approx(0.75, rel=0.01)
