@@ -50,7 +50,15 @@ def test_offset_stream_validated_and_stale_stream_holds(stack: OnlineStack) -> N
     link = stack.link
     assert link is not None
     publish = link.offset_publisher(VEHICLE_ID)
-    assert wait_until(lambda: link.latest(VEHICLE_ID) is not None, 5.0)
+    # Hovering is reported as soon as offboard starts; the hover setpoint shows in the next
+    # telemetry sample. The stream is anchored there.
+    assert wait_until(
+        lambda: (
+            (record := link.latest(VEHICLE_ID)) is not None
+            and all(math.isfinite(v) for v in record.telemetry.reference_position_ned_m)
+        ),
+        5.0,
+    )
     plan = OffsetStreamPlan("validation", max_offset_m=1.0, stale_after_s=0.2)
     reply = link.send(VEHICLE_ID, Command(CommandKind.START_OFFSETS, offsets=plan))
     assert reply.accepted, reply.reason
