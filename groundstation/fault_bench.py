@@ -39,6 +39,7 @@ from groundstation.processes import (
     Child,
     free_tcp_port,
     free_udp_block,
+    sim_link_port_args,
     spawn,
     wait_plant_ready,
 )
@@ -192,7 +193,7 @@ def _live_fuzz(cases: int, progress: Progress) -> dict[str, Any]:
     counts: dict[str, Any] = {"cases": 0, "crashes": 0, "no_reply": 0, "accepted": 0, "rejected": 0}
     link = FleetLink(Keys(), GroundZenohSettings(listen=(endpoint,)), keep_history=False)
     try:
-        processes.append(spawn("sim_link", ["-m", "sim_link", *_sim_ports(base, 1)], logs))
+        processes.append(spawn("sim_link", ["-m", "sim_link", *sim_link_port_args(base, 1)], logs))
         wait_plant_ready(processes[-1], 600.0)
         processes.append(spawn("vehicle 1", _vehicle_args(1, base, endpoint), logs))
         vehicle = processes[-1]
@@ -252,21 +253,6 @@ def _live_fuzz(cases: int, progress: Progress) -> dict[str, Any]:
 def _mode(link: FleetLink, vehicle_id: int) -> VehicleMode | None:
     status = link.status(vehicle_id)
     return status.mode if status else None
-
-
-def _sim_ports(base: int, vehicles: int) -> list[str]:
-    return [
-        "--vehicles",
-        str(vehicles),
-        "--offboard-port-base",
-        str(base),
-        "--local-port-base",
-        str(base + vehicles),
-        "--gcs-local-port-base",
-        str(base + 2 * vehicles),
-        "--gcs-port",
-        str(base + 3 * vehicles),
-    ]
 
 
 def _vehicle_args(vehicle_id: int, base: int, endpoint: str, *extra: str) -> list[str]:
@@ -338,7 +324,7 @@ def bench_soak(
     try:
         # No load: its message comes at motion-capture rate (50 Hz) and a vehicle publishes a
         # sample only when position and load of the same instant are in, which caps it there.
-        sim_args = ["-m", "sim_link", *_sim_ports(base, vehicles), "--load", "none"]
+        sim_args = ["-m", "sim_link", *sim_link_port_args(base, vehicles), "--load", "none"]
         processes.append(spawn("sim_link", sim_args, logs))
         wait_plant_ready(processes[-1], 600.0)
         for i in ids:

@@ -105,6 +105,23 @@ def spawn(name: str, args: list[str], logs: Path, *, to_terminal: bool = False) 
     return Child(name, popen, log_path, log_file)
 
 
+def sim_link_port_args(base: int, vehicles: int) -> list[str]:
+    """``python -m sim_link`` port options for a block of ``3 * vehicles + 1`` UDP ports from
+    ``base`` (``free_udp_block``): offboard remote, offboard local, GCS local, then the GCS port."""
+    return [
+        "--vehicles",
+        str(vehicles),
+        "--offboard-port-base",
+        str(base),
+        "--local-port-base",
+        str(base + vehicles),
+        "--gcs-local-port-base",
+        str(base + 2 * vehicles),
+        "--gcs-port",
+        str(base + 3 * vehicles),
+    ]
+
+
 PLANT_READY_MARK = "; ready after "  # the line sim_link prints once its endpoints are up
 PLANT_COMPILE_NOTE_AFTER_S = 3.0
 

@@ -26,7 +26,14 @@ import numpy as np
 from groundstation.fleet import Fleet, FleetError
 from groundstation.learning.agent import Observation
 from groundstation.link import FleetLink, GroundZenohSettings, TelemetryRecord
-from groundstation.processes import Child, free_tcp_port, free_udp_block, spawn, wait_plant_ready
+from groundstation.processes import (
+    Child,
+    free_tcp_port,
+    free_udp_block,
+    sim_link_port_args,
+    spawn,
+    wait_plant_ready,
+)
 from vehicle.interface import (
     Command,
     CommandKind,
@@ -85,20 +92,11 @@ class OnlineStack:
                 [
                     "-m",
                     "sim_link",
-                    "--vehicles",
-                    "1",
+                    *sim_link_port_args(base, 1),
                     "--load",
                     "slung",
                     "--controller",
                     "cascade",
-                    "--offboard-port-base",
-                    str(base),
-                    "--local-port-base",
-                    str(base + 1),
-                    "--gcs-local-port-base",
-                    str(base + 2),
-                    "--gcs-port",
-                    str(base + 3),
                 ],
                 self.logs,
             )

@@ -116,18 +116,32 @@ def test_a_mission_flies_over_a_delayed_zenoh_link_without_a_failsafe(
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True,
     )  # fmt: skip
-    time.sleep(1.0)  # the ground station listens before the relay connects upstream
-    relay = DelayRelay(ground_port, DELAY_S)
-    vehicle = VehicleProcess(1, sim.ports.offboard_remote(0), f"tcp/127.0.0.1:{relay.port}")
+    relay: DelayRelay | None = None
+    vehicle: VehicleProcess | None = None
+    finished = False
     try:
-        out, err = station.communicate(timeout=200)
-    except subprocess.TimeoutExpired:
-        os.killpg(station.pid, signal.SIGINT)
-        out, err = station.communicate(timeout=30)
-        pytest.fail(f"the mission did not finish:\n{err[-3000:]}")
+        time.sleep(1.0)  # the ground station listens before the relay connects upstream
+        relay = DelayRelay(ground_port, DELAY_S)
+        vehicle = VehicleProcess(1, sim.ports.offboard_remote(0), f"tcp/127.0.0.1:{relay.port}")
+        try:
+            out, err = station.communicate(timeout=200)
+            finished = True
+        except subprocess.TimeoutExpired:
+            pass
     finally:
-        code = vehicle.stop()
-        relay.close()
+        if station.poll() is None:  # whatever failed: the ground station goes too
+            os.killpg(station.pid, signal.SIGINT)
+            try:
+                out, err = station.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(station.pid, signal.SIGKILL)
+                out, err = station.communicate()
+        code = vehicle.stop() if vehicle is not None else 0
+        if relay is not None:
+            relay.close()
+    if not finished:
+        pytest.fail(f"the mission did not finish:\n{err[-3000:]}")
+    assert relay is not None and vehicle is not None
     assert code == 0, vehicle.output
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["ok"], summary
