@@ -141,17 +141,22 @@ def shared_payload_plant(mission: Mission) -> SharedPayloadPlant:
 
 def ring_consensus(mission: Mission) -> RingConsensus | None:
     """The followers' consensus of a shared-payload mission for the in-process fleet (None
-    without a ``[consensus]`` table, or with a virtual leader)."""
-    from groundstation.planning.payload_plant import RingConsensus
+    without a ``[consensus]`` table)."""
+    from groundstation.planning.payload_plant import LEADER, VIRTUAL, RingConsensus
 
     spec = mission.consensus
-    if spec is None or spec.virtual:
+    if spec is None:
         return None
     slots = {v.id: index for index, v in enumerate(mission.vehicles)}
+
+    def parent_slot(vehicle_id: int) -> int:
+        if vehicle_id == spec.leader_id:
+            return LEADER
+        parent = spec.parents[vehicle_id]
+        return VIRTUAL if parent == spec.leader_id and spec.virtual else slots[parent]
+
     return RingConsensus(
-        parents=tuple(
-            -1 if v.id == spec.leader_id else slots[spec.parents[v.id]] for v in mission.vehicles
-        ),
+        parents=tuple(parent_slot(v.id) for v in mission.vehicles),
         s1_m_s2=spec.s1_m_s2,
         s2_m_s2=spec.s2_m_s2,
         boundary_position_m=spec.boundary_position_m,

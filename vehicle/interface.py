@@ -901,8 +901,8 @@ class ConsensusPlan:
                 "consensus.s1_m_s2",
                 f"must be > s2_m_s2 + leader_max_acceleration_m_s2 ({s2 + a_max}), got {s1}",
             )
-        _finite("consensus.boundary_position_m", self.boundary_position_m, 0.0, 10.0)
-        _finite("consensus.boundary_velocity_m_s", self.boundary_velocity_m_s, 0.0, 10.0)
+        _finite("consensus.boundary_position_m", self.boundary_position_m, 0.0, 20.0)
+        _finite("consensus.boundary_velocity_m_s", self.boundary_velocity_m_s, 0.0, 20.0)
         if not isinstance(self.leader_trajectory, SampledTrajectory | PolynomialTrajectory):
             raise MessageError("consensus.leader_trajectory", "must be a trajectory")
         _finite("consensus.start_unix_s", self.start_unix_s, 0.0)

@@ -34,6 +34,8 @@ from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 from vehicle.interface import Limits, Trajectory
 
 SETTLE_S = 30.0  # the PX4-like velocity integrators need ~20 s to take up the cable pull
+LEADER = -1  # RingConsensus.parents: this slot is the leader (no term of its own)
+VIRTUAL = -2  # RingConsensus.parents: this slot's parent is the virtual leader (the reference)
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,7 @@ class RingConsensus:
     clamped to the vehicle's acceleration limit as ``vehicle.safety`` does. Without it, the
     in-process fleet's cubic swings 1.7 deg where the stack's swings 1.3-1.6."""
 
-    parents: tuple[int, ...]  # per ring slot: the parent's slot, -1 for the leader
+    parents: tuple[int, ...]  # per ring slot: the parent's slot, LEADER or VIRTUAL
     s1_m_s2: float
     s2_m_s2: float
     boundary_position_m: float
@@ -54,12 +56,20 @@ class RingConsensus:
     delay_samples: int = 1
 
     def __post_init__(self) -> None:
-        if sum(1 for p in self.parents if p < 0) != 1:
+        leaders = sum(1 for p in self.parents if p == LEADER)
+        if self.virtual_leader:
+            if leaders:
+                raise ValueError(f"a virtual leader leaves no slot as leader, got {self.parents}")
+        elif leaders != 1:
             raise ValueError(f"exactly one leader (parent -1) expected, got {self.parents}")
-        if any(p >= len(self.parents) or p == i for i, p in enumerate(self.parents)):
+        if any(p >= len(self.parents) or p == i or p < VIRTUAL for i, p in enumerate(self.parents)):
             raise ValueError(f"parents must name other slots, got {self.parents}")
         if self.delay_samples < 0:
             raise ValueError(f"delay_samples must be >= 0, got {self.delay_samples}")
+
+    @property
+    def virtual_leader(self) -> bool:
+        return VIRTUAL in self.parents
 
     def terms(
         self,
@@ -68,16 +78,23 @@ class RingConsensus:
         parent_positions: np.ndarray,
         parent_velocities: np.ndarray,
         offsets: np.ndarray,
+        leader_state: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray:
-        """(N, 3) kappa_i; zero for the leader."""
+        """(N, 3) kappa_i; zero for the leader. ``leader_state``: the virtual leader's
+        (position, velocity) as the followers last heard it."""
         kappa = np.zeros_like(positions)
         for i, parent in enumerate(self.parents):
-            if parent < 0:
+            if parent == LEADER:
                 continue
-            position_error = (parent_positions[parent] - offsets[parent]) - (
-                positions[i] - offsets[i]
-            )
-            velocity_error = parent_velocities[parent] - velocities[i]
+            if parent == VIRTUAL:
+                if leader_state is None:
+                    raise ValueError("a virtual leader's followers need leader_state")
+                reference, reference_velocity = leader_state
+            else:
+                reference = parent_positions[parent] - offsets[parent]
+                reference_velocity = parent_velocities[parent]
+            position_error = reference - (positions[i] - offsets[i])
+            velocity_error = reference_velocity - velocities[i]
             kappa[i] = self.s1_m_s2 * _switch(
                 position_error, self.boundary_position_m
             ) + self.s2_m_s2 * _switch(velocity_error, self.boundary_velocity_m_s)
@@ -155,12 +172,7 @@ class SharedPayloadPlant:
                 payload, attach = self._fly_in_consensus(fleet, references, self.consensus)
             self.rollouts += 1
             centroid = attach.mean(axis=0)
-            leader = self.consensus.parents.index(-1) if self.consensus is not None else 0
-            others = [i for i in range(len(self.offsets_ned_m)) if i != leader]
-            offsets = self.offsets_ned_m - self.offsets_ned_m[leader]
-            formation = (
-                attach[others] - attach[leader][None] - offsets[others][:, None, :]
-            ).transpose(1, 0, 2)
+            formation = self._formation_error(attach, position)
             angles = swing_angles_rad(payload - centroid)
             t_log = t_ref + dt  # the state after each held sample
             reference, _, _ = sample_trajectory(trajectory, t_log)
@@ -179,6 +191,19 @@ class SharedPayloadPlant:
             )
         return flights
 
+    def _formation_error(self, attach: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """(K, followers, 3): each follower's position error to its slot around the leader
+        (the virtual leader's slot is the reference)."""
+        virtual = self.consensus is not None and self.consensus.virtual_leader
+        if virtual:
+            return (attach - reference[None] - self.offsets_ned_m[:, None, :]).transpose(1, 0, 2)
+        leader = self.consensus.parents.index(LEADER) if self.consensus is not None else 0
+        others = [i for i in range(len(self.offsets_ned_m)) if i != leader]
+        offsets = self.offsets_ned_m - self.offsets_ned_m[leader]
+        return (attach[others] - attach[leader][None] - offsets[others][:, None, :]).transpose(
+            1, 0, 2
+        )
+
     def _fly_in_consensus(
         self, fleet: PayloadFleet, references: np.ndarray, consensus: RingConsensus
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -196,9 +221,20 @@ class SharedPayloadPlant:
                 [v.plant.state_vector[dyn.VX : dyn.VX + 3] for v in fleet.vehicles]
             )
             history.append((positions, velocities))
-            old_positions, old_velocities = history[max(0, k - consensus.delay_samples)]
+            old = max(0, k - consensus.delay_samples)
+            old_positions, old_velocities = history[old]
+            # The virtual leader: the reference (every slot's setpoint less its offset).
+            leader_state = (
+                references[0, old, ctl.SP_POS : ctl.SP_POS + 3] - self.offsets_ned_m[0],
+                references[0, old, ctl.SP_VEL : ctl.SP_VEL + 3],
+            )
             kappa = consensus.terms(
-                positions, velocities, old_positions, old_velocities, self.offsets_ned_m
+                positions,
+                velocities,
+                old_positions,
+                old_velocities,
+                self.offsets_ned_m,
+                leader_state,
             )
             sample = references[:, k : k + 1, :].copy()
             acceleration = sample[:, 0, ctl.SP_ACC : ctl.SP_ACC + 3] + kappa

@@ -11,7 +11,7 @@ import pytest
 from groundstation.mission import load_mission
 from groundstation.planning.cubic import cubic_chain
 from groundstation.planning.evaluate import evaluate_log, limits_violation
-from groundstation.planning.payload_plant import RingConsensus
+from groundstation.planning.payload_plant import LEADER, VIRTUAL, RingConsensus
 from groundstation.planning.payload_shaping import (
     SHAPES,
     PayloadShapingConfig,
@@ -58,12 +58,42 @@ def test_ring_consensus_is_the_boundary_layer_law_of_the_tree() -> None:
         dataclasses.replace(consensus, parents=(-1, 1, 1))
 
 
+def test_ring_consensus_after_a_virtual_leader_follows_the_leader_state() -> None:
+    consensus = RingConsensus(
+        parents=(VIRTUAL, VIRTUAL, 1),
+        s1_m_s2=2.4,
+        s2_m_s2=1.2,
+        boundary_position_m=3.0,
+        boundary_velocity_m_s=4.0,
+        max_acceleration_m_s2=5.0,
+    )
+    offsets = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]])
+    positions = offsets.copy()
+    positions[0, 0] -= 0.3  # slot 0 0.3 m behind its slot around the leader
+    velocities = np.zeros((3, 3))
+    leader = (np.array([0.0, 0.0, 0.0]), np.array([0.8, 0.0, 0.0]))
+    kappa = consensus.terms(positions, velocities, positions, velocities, offsets, leader)
+    np.testing.assert_allclose(kappa[0], [2.4 * 0.3 / 3.0 + 1.2 * 0.8 / 4.0, 0.0, 0.0])
+    np.testing.assert_allclose(kappa[1], [1.2 * 0.8 / 4.0, 0.0, 0.0])
+    np.testing.assert_allclose(kappa[2], 0.0)  # its parent, slot 1, is where it should be
+    with pytest.raises(ValueError, match="leader_state"):
+        consensus.terms(positions, velocities, positions, velocities, offsets)
+    with pytest.raises(ValueError, match="no slot as leader"):
+        dataclasses.replace(consensus, parents=(VIRTUAL, LEADER, 1))
+
+
 def test_the_mission_plant_flies_the_missions_consensus() -> None:
     mission = load_mission("consensus-payload")
     consensus = ring_consensus(mission)
     assert consensus is not None
-    assert consensus.parents == (-1, 0, 1, 1)  # 1 -> 2, 2 -> 3, 2 -> 4
+    assert consensus.parents == (VIRTUAL,) * 4  # every vehicle follows the virtual leader
     assert consensus.boundary_position_m == mission.consensus.boundary_position_m  # type: ignore[union-attr]
+    spec = mission.consensus
+    assert spec is not None and spec.virtual
+    # The gain conditions hold for the plan's peak (0.8 x the acceleration limit).
+    peak = 0.8 * mission.limits.max_acceleration_m_s2
+    assert spec.leader_max_acceleration_m_s2 >= peak
+    assert spec.s2_m_s2 > peak and spec.s1_m_s2 > spec.s2_m_s2 + peak
 
 
 def test_the_planned_move_stays_in_the_limits_and_stills_the_payload() -> None:

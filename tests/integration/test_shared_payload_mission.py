@@ -1,6 +1,6 @@
-"""``loadlift sitl --mission consensus-payload``: four vehicle processes carry one payload through
-the whole stack, the followers in consensus. Two full missions (the plan and its cubic
-baseline, about 2.5 minutes): marked slow, outside the default suite; run with
+"""``loadlift sitl --mission consensus-payload``: four vehicle processes carry one payload
+through the whole stack, each following a virtual leader in consensus. Two full missions (the
+plan and its cubic baseline, about 3 minutes): marked slow, outside the default suite; run with
 ``pytest -m slow``. The bounds are looser than the issue's targets (the README gives the
 measured numbers): the test guards the mechanism (a still start, the ring kept apart, the
 plan far better than the cubic flown the same way), not a busy machine's timing."""
@@ -45,5 +45,6 @@ def test_the_planned_move_stills_the_shared_payload_against_the_cubic(tmp_path: 
         assert summary["min_separation_m"] >= 1.0
     assert cubic["payload_residual_swing_deg"] > 1.0
     ratio = planned["payload_residual_swing_deg"] / cubic["payload_residual_swing_deg"]
-    assert ratio < 0.15, (planned, cubic)
-    assert planned["sync_error_max_after_3s_m"] < 0.08
+    assert ratio < 0.08, (planned, cubic)  # measured 0.028-0.029
+    assert planned["sync_error_max_after_3s_m"] < 0.06  # measured 0.041-0.042
+    assert planned["leader"] == "virtual"
