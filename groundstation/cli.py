@@ -54,14 +54,18 @@ def _run(args: argparse.Namespace) -> int:
     try:
         mission = load_mission(args.mission, args.vehicles, args.trajectory)
     except MissionError as error:
-        print(f"groundstation: mission error: {error}", file=sys.stderr)
+        print(f"loadlift run: error: {error}", file=sys.stderr)
         return 2
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
-        print(f"groundstation: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
+        print(
+            f"loadlift run: error: --zenoh-config {args.zenoh_config}: no such file",
+            file=sys.stderr,
+        )
         return 2
     if not (math.isfinite(args.discovery_timeout_s) and args.discovery_timeout_s > 0.0):
         print(
-            f"groundstation: --discovery-timeout-s must be > 0, got {args.discovery_timeout_s}",
+            "loadlift run: error: --discovery-timeout-s must be > 0, got "
+            f"{args.discovery_timeout_s}",
             file=sys.stderr,
         )
         return 2
@@ -83,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
             )
         )
     except Exception as error:  # Zenoh (bad endpoint, bad config), the viewer: say it, plainly
-        print(f"groundstation: error: {error}", file=sys.stderr)
+        print(f"loadlift run: error: {error}", file=sys.stderr)
         return 1
     return 0 if summary.get("ok") else 1
 
@@ -145,33 +149,38 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    bench = commands.add_parser("bench", help="measure speed (JSON with --json)")
-    bench.add_argument(
-        "target",
-        choices=["plant", "link", "fuzz", "soak", "link-faults"],
-        help="plant: plant speed; link: sim_link + vehicle processes + Zenoh; fuzz: "
-        "hypothesis fuzzing of decoders, validators and the MAVLink endpoint (cases, crashes, "
-        "nonfinite_setpoints_sent); soak: N vehicles' telemetry into a recording for "
-        "--soak-s (lost messages, memory); link-faults: the default mission clean and with "
-        "--loss/--latency-ms MAVLink faults (residual swing ratio)",
+    bench = commands.add_parser(
+        "bench",
+        help="measure speed, latency and robustness (JSON with --json)",
+        description="Benchmarks; each prints a table, or one JSON object with --json. "
+        "`loadlift bench NAME --help` lists a benchmark's options.",
     )
-    bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--steps", type=int, default=120_000, help="plant steps per timing")
-    bench.add_argument("--batch", type=int, default=256, help="rollouts in the batched timing")
-    bench.add_argument("--vehicles", type=int, default=4, help="link: vehicle processes")
-    bench.add_argument("--duration-s", type=float, default=20.0, help="link: measured time")
-    bench.add_argument(
-        "--rate-hz", type=float, default=50.0, help="link: setpoint and telemetry rate"
+    benchmarks = bench.add_subparsers(dest="target", required=True, metavar="BENCHMARK")
+
+    def benchmark(name: str, summary: str) -> argparse.ArgumentParser:
+        parser = benchmarks.add_parser(name, help=summary, description=summary)
+        parser.add_argument("--json", action="store_true", help="print one JSON object")
+        parser.set_defaults(handler=_bench)
+        return parser
+
+    plant = benchmark("plant", "how fast the plant runs, with the controller in the loop")
+    plant.add_argument("--steps", type=int, default=120_000, help="plant steps per timing")
+    plant.add_argument("--batch", type=int, default=256, help="rollouts in the batched timing")
+    link = benchmark(
+        "link",
+        "sim_link + vehicle processes + Zenoh: telemetry latency, setpoint period, gaps, drops",
     )
-    bench.add_argument(
+    link.add_argument("--vehicles", type=int, default=4, help="vehicle processes")
+    link.add_argument("--duration-s", type=float, default=20.0, help="measured time")
+    link.add_argument("--rate-hz", type=float, default=50.0, help="setpoint and telemetry rate")
+    link.add_argument(
         "--secure",
         action="store_true",
-        help="link: Zenoh mutual TLS + access control and MAVLink signing (docs/security.md)",
+        help="Zenoh mutual TLS + access control and MAVLink signing (docs/security.md)",
     )
     from groundstation.fault_cli import add_fault_bench_options
 
-    add_fault_bench_options(bench)
-    bench.set_defaults(handler=_bench)
+    add_fault_bench_options(benchmark)
 
     viewer_help = (
         "live Rerun view: spawn the native viewer, serve the web viewer (prints its URL), or none"

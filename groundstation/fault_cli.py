@@ -22,23 +22,35 @@ def add_fault_argument(parser: Any) -> None:
 FAULT_BENCHES = ("fuzz", "soak", "link-faults")
 
 
-def add_fault_bench_options(bench: Any) -> None:
-    bench.add_argument(
-        "--cases", type=int, default=100_000, help="fuzz: hypothesis cases (vehicle + plant)"
+def add_fault_bench_options(benchmark: Any) -> None:
+    """The reliability benchmarks; ``benchmark(name, summary)`` returns a new subparser."""
+    fuzz = benchmark(
+        "fuzz",
+        "hypothesis fuzzing of every decoder, the validators and the plant's MAVLink endpoint, "
+        "plus hostile commands to a real vehicle process (cases, crashes, "
+        "nonfinite_setpoints_sent)",
     )
-    bench.add_argument(
+    fuzz.add_argument(
+        "--cases", type=int, default=100_000, help="hypothesis cases (vehicle + plant)"
+    )
+    fuzz.add_argument(
         "--live-cases",
         type=int,
         default=1000,
-        help="fuzz: hostile command payloads to a real vehicle process over Zenoh",
+        help="hostile command payloads to a real vehicle process over Zenoh",
     )
-    bench.add_argument(
-        "--soak-s", type=float, default=600.0, help="soak: how long telemetry streams [s]"
+    soak = benchmark(
+        "soak", "N vehicles' telemetry into a recording for --soak-s: lost messages, memory"
     )
-    bench.add_argument(
-        "--soak-rate-hz", type=float, default=100.0, help="soak: telemetry rate per vehicle"
+    soak.add_argument("--vehicles", type=int, default=4, help="vehicles streaming telemetry")
+    soak.add_argument("--soak-s", type=float, default=600.0, help="how long telemetry streams [s]")
+    soak.add_argument(
+        "--soak-rate-hz", type=float, default=100.0, help="telemetry rate per vehicle"
     )
-    bench.add_argument("--loss", type=float, default=20.0, help="link-faults: packet loss [%%]")
-    bench.add_argument(
-        "--latency-ms", type=float, default=50.0, help="link-faults: added latency [ms]"
+    faults = benchmark(
+        "link-faults",
+        "the default mission clean and with --loss/--latency-ms MAVLink faults: residual "
+        "swing ratio",
     )
+    faults.add_argument("--loss", type=float, default=20.0, help="packet loss [%%]")
+    faults.add_argument("--latency-ms", type=float, default=50.0, help="added latency [ms]")

@@ -115,13 +115,19 @@ def run_sitl(config: SitlConfig) -> int:
     try:
         mission = load_mission(config.mission, config.vehicles, config.trajectory_file)
     except MissionError as error:
-        print(f"loadlift sitl: mission error: {error}", file=sys.stderr)
+        print(f"loadlift sitl: error: {error}", file=sys.stderr)
         return 2
     if not (math.isfinite(config.speed) and 0.05 <= config.speed <= 50.0):
-        print(f"loadlift sitl: --speed must be in [0.05, 50], got {config.speed}", file=sys.stderr)
+        print(
+            f"loadlift sitl: error: --speed must be in [0.05, 50], got {config.speed}",
+            file=sys.stderr,
+        )
         return 2
     if not (math.isfinite(config.timeout_s) and config.timeout_s > 0.0):
-        print(f"loadlift sitl: --timeout-s must be > 0, got {config.timeout_s}", file=sys.stderr)
+        print(
+            f"loadlift sitl: error: --timeout-s must be > 0, got {config.timeout_s}",
+            file=sys.stderr,
+        )
         return 2
     if config.speed != 1.0:
         print(
@@ -133,11 +139,11 @@ def run_sitl(config: SitlConfig) -> int:
     try:
         specs = check_faults(config.faults, [v.id for v in mission.vehicles])
     except ValueError as error:
-        print(f"loadlift sitl: --fault: {error}", file=sys.stderr)
+        print(f"loadlift sitl: error: --fault: {error}", file=sys.stderr)
         return 2
     if specs and config.zenoh_tls:
         # The fault report watches the vehicles through a plain Zenoh observer session.
-        print("loadlift sitl: --fault and --zenoh-tls cannot be combined", file=sys.stderr)
+        print("loadlift sitl: error: --fault and --zenoh-tls cannot be combined", file=sys.stderr)
         return 2
     vehicles = len(mission.vehicles)
     logs = config.logs_dir or Path(tempfile.mkdtemp(prefix="loadlift-sitl-"))

@@ -239,7 +239,10 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
         try:
             plot_flights(args.plot, logs, args.method)
         except OSError as failure:
-            print(f"loadlift plan swing-free: cannot write {args.plot}: {failure}", file=sys.stderr)
+            print(
+                f"loadlift plan swing-free: error: cannot write {args.plot}: {failure}",
+                file=sys.stderr,
+            )
             return 1
         summary["plot"] = str(args.plot)
     if args.save_logs is not None:
@@ -251,7 +254,7 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
                 angles = log.load_angles_rad
                 write_log(args.save_logs / f"{name}.csv", log.t_s, angles[:, 0], angles[:, 1])
         except OSError as failure:
-            print(f"loadlift plan swing-free: cannot write logs: {failure}", file=sys.stderr)
+            print(f"loadlift plan swing-free: error: cannot write logs: {failure}", file=sys.stderr)
             return 1
     if args.json:
         print(json.dumps(summary))
@@ -320,7 +323,7 @@ def run_analyze_psd(args: argparse.Namespace) -> int:
             log = read_log(path, args.vehicle).between(args.start_s, args.end_s)
             powers = load_angle_power(log)
         except (OSError, ValueError) as failure:
-            print(f"loadlift analyze psd: {path}: {failure}", file=sys.stderr)
+            print(f"loadlift analyze psd: error: {path}: {failure}", file=sys.stderr)
             return 2
         results.append(
             {

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -113,3 +115,17 @@ def test_bench_plant_prints_one_json_object() -> None:
         assert key in report
     assert report["plant_steps_per_s"] > 0
     assert report["rk4_vs_dop853_max_position_error_m"] < 1e-4
+
+
+def test_each_benchmark_takes_only_its_own_options() -> None:
+    from groundstation.cli import build_parser
+
+    parser = build_parser()
+    soak = parser.parse_args(["bench", "soak", "--vehicles", "2", "--soak-s", "5", "--json"])
+    assert (soak.target, soak.vehicles, soak.soak_s, soak.json) == ("soak", 2, 5.0, True)
+    faults = parser.parse_args(["bench", "link-faults", "--loss", "10"])
+    assert (faults.target, faults.loss, faults.latency_ms) == ("link-faults", 10.0, 50.0)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bench", "plant", "--loss", "10"])  # a link-faults option
+    help_text = run("-m", "groundstation", "bench", "fuzz", "--help").stdout
+    assert "--live-cases" in help_text and "--soak-s" not in help_text
