@@ -74,8 +74,11 @@ class ProgressRefresher:
             self._progress.vehicles = self._fleet.describe()
 
     def stop(self) -> None:
+        """Stop refreshing, after one last look: the vehicles may have disarmed since."""
         self._stop.set()
         self._thread.join(timeout=1.0)
+        with contextlib.suppress(Exception):
+            self._progress.vehicles = self._fleet.describe()
 
 
 def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajectory:
