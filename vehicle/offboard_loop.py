@@ -50,8 +50,8 @@ from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
 
 MAX_STORED_TRAJECTORIES = 16
 OFFBOARD_ATTEMPTS = 3  # entering offboard after take-off
-# The arm command's ACK comes before the heartbeat that shows the vehicle armed (5 Hz, later on a
-# busy host): until that heartbeat, or this long, "not armed" is old news, not a disarm.
+# The arm command's ACK comes before the heartbeat that shows the vehicle armed (later on a busy
+# host): ARM waits this long for that heartbeat before it calls the vehicle armed.
 ARM_CONFIRM_S = 3.0
 EXIT_GRACE_S = 3.0
 AIRBORNE = (
@@ -148,7 +148,6 @@ class VehicleNode:
         self._entering_offboard = False
         self._offboard_lost_since = math.inf
         self._lost_airborne = False  # the autopilot link went while the vehicle flew
-        self._arm_unconfirmed_until = 0.0  # monotonic; see ARM_CONFIRM_S
         self._status_dirty = True
         self._command_lock = asyncio.Lock()
         self._tasks: set[asyncio.Task[None]] = set()
@@ -335,15 +334,10 @@ class VehicleNode:
                 task = asyncio.create_task(self._enter_offboard_hover())
                 self._tasks.add(task)
                 task.add_done_callback(self._tasks.discard)
-        if state.armed:
-            self._arm_unconfirmed_until = 0.0
-        awaiting_armed_heartbeat = (
-            self.mode == VehicleMode.ARMED and time.monotonic() < self._arm_unconfirmed_until
-        )
         if (
-            self.mode in (VehicleMode.LANDING, VehicleMode.ARMED, VehicleMode.HOLD)
+            self.mode
+            in (VehicleMode.LANDING, VehicleMode.ARMED, VehicleMode.TAKING_OFF, VehicleMode.HOLD)
             and not state.armed
-            and not awaiting_armed_heartbeat
         ):
             self.active = None
             self.failsafe = ""
@@ -573,7 +567,16 @@ class VehicleNode:
             if self.mode != VehicleMode.IDLE:
                 return f"arm needs mode IDLE, vehicle is {self.mode.name}"
             await self.autopilot.arm()
-            self._arm_unconfirmed_until = time.monotonic() + ARM_CONFIRM_S
+            # Until the armed heartbeat arrives, the supervision would read the old "not armed"
+            # as a disarm (on a busy host it did, and the take-off after it was refused).
+            deadline = time.monotonic() + ARM_CONFIRM_S
+            while not state.armed:
+                if time.monotonic() > deadline:
+                    return (
+                        "the autopilot acknowledged the arm but did not report armed within "
+                        f"{ARM_CONFIRM_S:g} s"
+                    )
+                await asyncio.sleep(0.02)
             self._set_mode(VehicleMode.ARMED, "armed")
             return ""
         if kind == CommandKind.DISARM:

@@ -46,8 +46,9 @@ class FlightLog:
     velocity_ned_m_s: np.ndarray  # (K, 3)
     load_angles_rad: np.ndarray  # (K, 2)
     load_rates_rad_s: np.ndarray  # (K, 2)
-    # A fleet's flight (shared payload): each other vehicle's position less the leader's and
-    # their formation offset, (K, N - 1, 3); None for one vehicle.
+    # A fleet's flight (shared payload): each follower's position less the leader's and its
+    # formation offset, (K, N - 1, 3), or less the virtual leader's (the reference), (K, N, 3);
+    # None for one vehicle.
     formation_error_ned_m: np.ndarray | None = None
 
 

@@ -64,6 +64,13 @@ class RingConsensus:
             raise ValueError(f"exactly one leader (parent -1) expected, got {self.parents}")
         if any(p >= len(self.parents) or p == i or p < VIRTUAL for i, p in enumerate(self.parents)):
             raise ValueError(f"parents must name other slots, got {self.parents}")
+        for start in range(len(self.parents)):  # every chain of parents reaches a leader
+            seen, slot = {start}, start
+            while self.parents[slot] >= 0:
+                slot = self.parents[slot]
+                if slot in seen:
+                    raise ValueError(f"the parents form a cycle through slot {start}")
+                seen.add(slot)
         if self.delay_samples < 0:
             raise ValueError(f"delay_samples must be >= 0, got {self.delay_samples}")
 
@@ -172,10 +179,10 @@ class SharedPayloadPlant:
                 payload, attach = self._fly_in_consensus(fleet, references, self.consensus)
             self.rollouts += 1
             centroid = attach.mean(axis=0)
-            formation = self._formation_error(attach, position)
-            angles = swing_angles_rad(payload - centroid)
             t_log = t_ref + dt  # the state after each held sample
             reference, _, _ = sample_trajectory(trajectory, t_log)
+            formation = self._formation_error(attach, reference)
+            angles = swing_angles_rad(payload - centroid)
             flights.append(
                 FlightLog(
                     trajectory_id=trajectory.trajectory_id,
@@ -193,7 +200,7 @@ class SharedPayloadPlant:
 
     def _formation_error(self, attach: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """(K, followers, 3): each follower's position error to its slot around the leader
-        (the virtual leader's slot is the reference)."""
+        (a virtual leader: around ``reference``, sampled at the same times as ``attach``)."""
         virtual = self.consensus is not None and self.consensus.virtual_leader
         if virtual:
             return (attach - reference[None] - self.offsets_ned_m[:, None, :]).transpose(1, 0, 2)
@@ -221,12 +228,13 @@ class SharedPayloadPlant:
                 [v.plant.state_vector[dyn.VX : dyn.VX + 3] for v in fleet.vehicles]
             )
             history.append((positions, velocities))
-            old = max(0, k - consensus.delay_samples)
-            old_positions, old_velocities = history[old]
-            # The virtual leader: the reference (every slot's setpoint less its offset).
+            old_positions, old_velocities = history[max(0, k - consensus.delay_samples)]
+            # The virtual leader: the reference (every slot's setpoint less its offset), not
+            # delayed: the vehicles carry its telemetry forward to their own sample time, exact
+            # for a kinematic point.
             leader_state = (
-                references[0, old, ctl.SP_POS : ctl.SP_POS + 3] - self.offsets_ned_m[0],
-                references[0, old, ctl.SP_VEL : ctl.SP_VEL + 3],
+                references[0, k, ctl.SP_POS : ctl.SP_POS + 3] - self.offsets_ned_m[0],
+                references[0, k, ctl.SP_VEL : ctl.SP_VEL + 3],
             )
             kappa = consensus.terms(
                 positions,

@@ -80,6 +80,8 @@ def test_ring_consensus_after_a_virtual_leader_follows_the_leader_state() -> Non
         consensus.terms(positions, velocities, positions, velocities, offsets)
     with pytest.raises(ValueError, match="no slot as leader"):
         dataclasses.replace(consensus, parents=(VIRTUAL, LEADER, 1))
+    with pytest.raises(ValueError, match="cycle"):
+        dataclasses.replace(consensus, parents=(VIRTUAL, 2, 1))
 
 
 def test_the_mission_plant_flies_the_missions_consensus() -> None:
@@ -120,7 +122,7 @@ def test_the_planned_move_stays_in_the_limits_and_stills_the_payload() -> None:
     cubic_swing = evaluate_log(cubic_log).residual_swing_deg
     planned_swing = evaluate_log(planned_log).residual_swing_deg
     assert cubic_swing > 1.0
-    # The full budget (150 flights) reaches ~0.045 of the cubic; 40 must already be near it.
+    # The full budget (150 flights) reaches ~0.028 of the cubic; 40 must already be near it.
     assert planned_swing < 0.08 * cubic_swing
 
 
