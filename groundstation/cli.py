@@ -12,8 +12,30 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+# Each benchmark option's allowed range: (attribute, low, high).
+_BENCH_RANGES: dict[str, list[tuple[str, float, float]]] = {
+    "plant": [("steps", 1000, 10_000_000), ("batch", 1, 4096)],
+    "link": [("vehicles", 1, 16), ("duration_s", 1.0, 3600.0), ("rate_hz", 1.0, 500.0)],
+    "fuzz": [("cases", 1, 10_000_000), ("live_cases", 0, 1_000_000)],
+    "soak": [("vehicles", 1, 16), ("soak_s", 1.0, 86_400.0), ("soak_rate_hz", 1.0, 1000.0)],
+    "link-faults": [("loss", 0.0, 100.0), ("latency_ms", 0.0, 5000.0)],
+}
+
+
+def _bench_input_error(args: argparse.Namespace) -> str:
+    for name, low, high in _BENCH_RANGES[args.target]:
+        value = getattr(args, name)
+        if not (math.isfinite(value) and low <= value <= high):
+            option = "--" + name.replace("_", "-")
+            return f"{option} must be in [{low}, {high}], got {value}"
+    return ""
+
 
 def _bench(args: argparse.Namespace) -> int:
+    problem = _bench_input_error(args)
+    if problem:
+        print(f"loadlift bench {args.target}: error: {problem}", file=sys.stderr)
+        return 2
     if args.target == "plant":
         from sim_link.bench import bench_plant
 
@@ -51,8 +73,15 @@ def _run(args: argparse.Namespace) -> int:
     from groundstation.station import StationConfig, main
     from vehicle.interface import Keys
 
+    if (args.mission is None) == (args.mission_option is None):
+        print(
+            "loadlift run: error: name one mission: `loadlift run MISSION` (see `loadlift "
+            "missions`)",
+            file=sys.stderr,
+        )
+        return 2
     try:
-        mission = load_mission(args.mission, args.vehicles, args.trajectory)
+        mission = load_mission(args.mission or args.mission_option, args.vehicles, args.trajectory)
     except MissionError as error:
         print(f"loadlift run: error: {error}", file=sys.stderr)
         return 2
@@ -158,10 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     benchmarks = bench.add_subparsers(dest="target", required=True, metavar="BENCHMARK")
 
     def benchmark(name: str, summary: str) -> argparse.ArgumentParser:
-        parser = benchmarks.add_parser(name, help=summary, description=summary)
-        parser.add_argument("--json", action="store_true", help="print one JSON object")
-        parser.set_defaults(handler=_bench)
-        return parser
+        subparser = benchmarks.add_parser(name, help=summary, description=summary)
+        subparser.add_argument("--json", action="store_true", help="print one JSON object")
+        subparser.set_defaults(handler=_bench)
+        return subparser
 
     plant = benchmark("plant", "how fast the plant runs, with the controller in the loop")
     plant.add_argument("--steps", type=int, default=120_000, help="plant steps per timing")
@@ -195,7 +224,12 @@ def build_parser() -> argparse.ArgumentParser:
             "sim_link. Listens for them on Zenoh."
         ),
     )
-    run.add_argument("mission", help="mission file or shipped mission name (see `missions`)")
+    run.add_argument(
+        "mission",
+        nargs="?",
+        help="mission file or shipped mission name (see `missions`); or give it as --mission",
+    )
+    run.add_argument("--mission", dest="mission_option", metavar="MISSION", help=argparse.SUPPRESS)
     run.add_argument(
         "--vehicles",
         type=int,
@@ -363,8 +397,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return cli(arguments[1:])
     parser = build_parser()
     _show_defaults(parser)
-    args = parser.parse_args(arguments)
+    args, unknown = parser.parse_known_args(arguments)
+    if unknown:
+        # Said by the subcommand that was given them, with its usage (not loadlift's).
+        _chosen_parser(parser, args).error(f"unrecognized arguments: {' '.join(unknown)}")
     return int(args.handler(args))
+
+
+def _chosen_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Any:
+    """The innermost subcommand parser that ``args`` went through."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            name = getattr(args, action.dest, None)
+            if name in action.choices:
+                return _chosen_parser(action.choices[name], args)
+    return parser
 
 
 if __name__ == "__main__":

@@ -129,3 +129,17 @@ def test_each_benchmark_takes_only_its_own_options() -> None:
         parser.parse_args(["bench", "plant", "--loss", "10"])  # a link-faults option
     help_text = run("-m", "groundstation", "bench", "fuzz", "--help").stdout
     assert "--live-cases" in help_text and "--soak-s" not in help_text
+
+
+def test_bench_and_run_input_errors_name_the_option_and_the_command() -> None:
+    batch = run("-m", "groundstation", "bench", "plant", "--batch", "0")
+    assert batch.returncode == 2
+    assert "loadlift bench plant: error: --batch must be in [1, 4096], got 0" in batch.stderr
+    loss = run("-m", "groundstation", "bench", "link-faults", "--loss", "150")
+    assert loss.returncode == 2 and "--loss must be in [0.0, 100.0]" in loss.stderr
+    wrong = run("-m", "groundstation", "bench", "plant", "--loss", "5")
+    assert wrong.returncode == 2
+    assert "usage: loadlift bench plant" in wrong.stderr
+    assert "unrecognized arguments: --loss 5" in wrong.stderr
+    nothing = run("-m", "groundstation", "run")
+    assert nothing.returncode == 2 and "name one mission" in nothing.stderr
