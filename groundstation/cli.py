@@ -71,7 +71,7 @@ def _run(args: argparse.Namespace) -> int:
     from groundstation.link import GroundZenohSettings
     from groundstation.mission import MissionError, load_mission
     from groundstation.station import StationConfig, main
-    from vehicle.interface import Keys
+    from vehicle.interface import Keys, zenoh_settings_problem
 
     if (args.mission is None) == (args.mission_option is None):
         print(
@@ -85,11 +85,11 @@ def _run(args: argparse.Namespace) -> int:
     except MissionError as error:
         print(f"loadlift run: error: {error}", file=sys.stderr)
         return 2
-    if args.zenoh_config is not None and not args.zenoh_config.is_file():
-        print(
-            f"loadlift run: error: --zenoh-config {args.zenoh_config}: no such file",
-            file=sys.stderr,
-        )
+    problem = zenoh_settings_problem(
+        args.zenoh_config, args.zenoh_listen or (), args.zenoh_connect or ()
+    )
+    if problem:
+        print(f"loadlift run: error: {problem}", file=sys.stderr)
         return 2
     if not (math.isfinite(args.discovery_timeout_s) and args.discovery_timeout_s > 0.0):
         print(

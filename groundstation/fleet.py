@@ -47,9 +47,15 @@ class Fleet:
                 f"connecting to the autopilot) after {timeout_s:.0f} s"
             )
 
-    def wait_mode(self, modes: Iterable[VehicleMode], timeout_s: float, what: str) -> None:
+    def wait_mode(
+        self,
+        modes: Iterable[VehicleMode],
+        timeout_s: float,
+        what: str,
+        ids: Iterable[int] | None = None,
+    ) -> None:
         wanted = set(modes)
-        missing = self._wait(lambda i: self.mode(i) in wanted, timeout_s)
+        missing = self._wait(lambda i: self.mode(i) in wanted, timeout_s, ids)
         if missing:
             details = ", ".join(f"{i}: {self._reason(i)}" for i in missing)
             raise FleetError(f"timed out after {timeout_s:.0f} s waiting for {what} ({details})")
@@ -58,10 +64,13 @@ class Fleet:
         status = self.link.status(vehicle_id)
         return f"{status.mode.name} ({status.reason})" if status else "no status"
 
-    def _wait(self, ok: Callable[[int], bool], timeout_s: float) -> list[int]:
+    def _wait(
+        self, ok: Callable[[int], bool], timeout_s: float, ids: Iterable[int] | None = None
+    ) -> list[int]:
         deadline = time.monotonic() + timeout_s
+        waited_for = list(self.ids if ids is None else ids)
         while True:
-            missing = [i for i in self.ids if not ok(i)]
+            missing = [i for i in waited_for if not ok(i)]
             if not missing or time.monotonic() > deadline:
                 return missing
             time.sleep(0.05)
@@ -96,8 +105,10 @@ class Fleet:
         return start
 
     def land(self, timeout_s: float = 60.0) -> None:
+        """Land every vehicle heard from (one never heard from has nothing to land)."""
         errors = []
-        for i in self.ids:
+        heard = [i for i in self.ids if self.mode(i) is not None or self.link.latest(i) is not None]
+        for i in heard:
             if self.mode(i) in (VehicleMode.IDLE, VehicleMode.LANDING):
                 continue
             reply = self.link.send(i, Command(CommandKind.LAND), self.command_timeout_s)
@@ -105,4 +116,4 @@ class Fleet:
                 errors.append(f"vehicle {i}: {reply.reason}")
         if errors:
             raise FleetError("land rejected: " + "; ".join(errors))
-        self.wait_mode([VehicleMode.IDLE], timeout_s, "landing and disarm")
+        self.wait_mode([VehicleMode.IDLE], timeout_s, "landing and disarm", heard)

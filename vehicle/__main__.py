@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from vehicle.interface import Keys
+from vehicle.interface import Keys, zenoh_settings_problem
 from vehicle.mavlink_signing import load_signing_key
 from vehicle.offboard_loop import VehicleConfig, main
 from vehicle.safety import AttitudeGains, Limits
@@ -194,8 +194,11 @@ def config_from_args(argv: Sequence[str] | None = None) -> VehicleConfig:
         east_min_m=east_min,
         east_max_m=east_max,
     )
-    if args.zenoh_config is not None and not args.zenoh_config.is_file():
-        raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
+    problem = zenoh_settings_problem(
+        args.zenoh_config, args.zenoh_listen or (), args.zenoh_connect or ()
+    )
+    if problem:
+        raise ValueError(problem)
     zenoh = ZenohSettings(
         config_file=args.zenoh_config,
         connect=tuple(args.zenoh_connect) if args.zenoh_connect else ("tcp/127.0.0.1:7447",),

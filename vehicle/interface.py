@@ -16,7 +16,9 @@ import json
 import math
 import re
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -49,6 +51,35 @@ class MessageType(enum.IntEnum):
     REPLY = 4
     HEARTBEAT = 5
     OFFSET = 6
+
+
+# --- Zenoh settings from the command line ------------------------------------------------------
+
+_ZENOH_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/[^?#\s]+(\?[^#\s]*)?(#\S*)?")
+ZENOH_CONFIG_SUFFIXES = (".json5", ".json", ".yaml", ".yml")
+
+
+def zenoh_settings_problem(
+    config_file: Path | None, listen: Sequence[str], connect: Sequence[str]
+) -> str:
+    """'' if Zenoh can take these options, else what is wrong with which one: checked before a
+    session opens, whose own errors are Rust debug dumps."""
+    if config_file is not None:
+        if not config_file.is_file():
+            return f"--zenoh-config {config_file}: no such file"
+        if config_file.suffix.lower() not in ZENOH_CONFIG_SUFFIXES:
+            return (
+                f"--zenoh-config {config_file}: Zenoh reads {', '.join(ZENOH_CONFIG_SUFFIXES)} "
+                "files"
+            )
+    for option, endpoints in (("--zenoh-listen", listen), ("--zenoh-connect", connect)):
+        for endpoint in endpoints:
+            if not _ZENOH_ENDPOINT.fullmatch(endpoint):
+                return (
+                    f"{option} {endpoint!r}: an endpoint is PROTOCOL/ADDRESS, e.g. "
+                    "tcp/127.0.0.1:7447 or tls/host:7447"
+                )
+    return ""
 
 
 # --- key expressions ---------------------------------------------------------------------------

@@ -1256,3 +1256,18 @@ def test_mutated_commands_decode_or_raise_message_error(command: Command, data: 
         for value in body.values():
             if isinstance(value, list):
                 assert np.all(np.isfinite(np.asarray(value, dtype=float)))
+
+
+def test_zenoh_settings_are_checked_before_a_session_opens(tmp_path) -> None:
+    from vehicle.interface import zenoh_settings_problem
+
+    good = tmp_path / "zenoh.json5"
+    good.write_text("{}")
+    assert zenoh_settings_problem(good, ["tcp/127.0.0.1:7447"], ["tls/host:7447?x=1#y=2"]) == ""
+    assert "no such file" in zenoh_settings_problem(tmp_path / "missing.json5", [], [])
+    text = tmp_path / "zenoh.txt"
+    text.write_text("{}")
+    assert ".json5" in zenoh_settings_problem(text, [], [])
+    problem = zenoh_settings_problem(None, [], ["127.0.0.1:7447"])
+    assert problem.startswith("--zenoh-connect '127.0.0.1:7447'") and "PROTOCOL/ADDRESS" in problem
+    assert zenoh_settings_problem(None, ["tcp/"], []).startswith("--zenoh-listen")
