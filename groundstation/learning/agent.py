@@ -16,10 +16,15 @@ Per axis a (north, east) and step k (``step_s``, 20 Hz by default; the seed lear
   greedy gains in the hundreds). An action whose effect persists until the next actions undo
   it shapes Q clearly. A velocity-like reference also keeps the problem the same wherever the
   vehicle is, so Q needs no absolute position.
-- state s = [e_L, e_L', w, w', r', r'', v_sp] on that axis: the load's tracking error
+- state s = [e_L, e_L', w, w', r', r'', v_sp, u_prev] on that axis: the load's tracking error
   ``e_L = x_Lref - x_L`` and its rate, the load's horizontal offset from the vehicle
   ``w = x_L - x`` (the swing, ``l sin(theta_L)``) and its rate, the reference's velocity and
-  acceleration (what the load must do next), and the velocity setpoint.
+  acceleration (what the load must do next), the velocity setpoint, and the action of the
+  step before. The vehicle flies u as acceleration feed-forward and its tilt follows it with a
+  lag, so what the last action set in motion is a state the next step depends on; without it
+  (``action_in_state=False``) the transitions after an exploratory action look random, LSTD-Q
+  fits a wrong Q-function, and more exploration made the learnt policy worse, not better
+  (README, "What limits the accuracy").
 - reward (6.6): ``r = -c1 |u| - c2 e_L^2 - c3 theta_L^2`` with theta_L = asin(w / l), the
   swing angle on that axis in the world frame, all after the step.
 
@@ -49,7 +54,7 @@ from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, QuadrotorParams, SlungLoad, hummingbird
 
 AXES = ("north", "east")
-STATE_DIMENSION = 7
+STATE_DIMENSION = 8
 HOVER_NED_M = (0.0, 0.0, -1.5)
 
 
@@ -89,8 +94,11 @@ class AgentConfig:
     c_action: float = 0.01  # c1, per m/s^2
     c_error: float = 1.0  # c2, per m^2
     c_angle: float = 0.05  # c3, per rad^2
-    # Typical magnitudes of [e_L, e_L', w, w', r', r'', v_sp] (m, m/s, m, m/s, m/s, m/s^2, m/s).
-    state_scales: tuple[float, ...] = (0.2, 0.5, 0.1, 0.3, 0.5, 0.5, 0.5)
+    # Typical magnitudes of [e_L, e_L', w, w', r', r'', v_sp, u_prev]
+    # (m, m/s, m, m/s, m/s, m/s^2, m/s, m/s^2).
+    state_scales: tuple[float, ...] = (0.2, 0.5, 0.1, 0.3, 0.5, 0.5, 0.5, 1.0)
+    # u_prev in the state (the module docstring says why); False drops it (7 state functions).
+    action_in_state: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.step_s) and 0.001 <= self.step_s <= 1.0):
@@ -196,10 +204,14 @@ class PlantEnvironment:
 
 
 def axis_states(
-    observation: Observation, reference: LoadReference, t_s: float, velocity_setpoint: np.ndarray
+    observation: Observation,
+    reference: LoadReference,
+    t_s: float,
+    velocity_setpoint: np.ndarray,
+    previous_action: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per axis [e_L, e_L', w, w', r', r'', v_sp] (rows north, east), the 3-D load error
-    and the reference position."""
+    """Per axis [e_L, e_L', w, w', r', r'', v_sp, u_prev] (rows north, east; u_prev is
+    ``previous_action``, zero if None), the 3-D load error and the reference position."""
     r, r_dot, r_ddot = reference.sample(t_s)
     error = r - observation.load_position_ned_m
     error_rate = r_dot - observation.load_velocity_ned_m_s
@@ -214,6 +226,7 @@ def axis_states(
             r_dot[:2],
             r_ddot[:2],
             velocity_setpoint,
+            np.zeros(2) if previous_action is None else previous_action,
         ]
     )
     return states, error, r
@@ -231,7 +244,8 @@ class LoadTrackingAgent:
     def __init__(self, config: AgentConfig | None = None, seed: int | None = None) -> None:
         self.config = config or AgentConfig()
         c = self.config
-        self.basis = QuadraticBasis(c.state_scales)
+        self.dimension = STATE_DIMENSION if c.action_in_state else STATE_DIMENSION - 1
+        self.basis = QuadraticBasis(c.state_scales[: self.dimension])
         seeds = np.random.SeedSequence(seed).spawn(len(AXES))
         coupling = agent_coupling(c, self.basis)
         theta0 = initial_theta(c, self.basis)
@@ -358,6 +372,7 @@ def run_agent(
     u = np.zeros(2)
     v_sp = np.zeros(2)
     states, _, _ = axis_states(observation, reference, 0.0, v_sp)
+    states = states[:, : agent.dimension]
     dt = environment.step_s
     leak = max(0.0, 1.0 - dt / config.velocity_leak_s)
     clock = time.perf_counter
@@ -371,7 +386,8 @@ def run_agent(
         v_sp = np.clip(v_sp * leak + u * dt, -config.max_speed_m_s, config.max_speed_m_s)
         observation = environment.step(v_sp, u)
         t = observation.t_s - t0
-        next_states, _, r_position = axis_states(observation, reference, t, v_sp)
+        next_states, _, r_position = axis_states(observation, reference, t, v_sp, u)
+        next_states = next_states[:, : agent.dimension]
         for a, learner in enumerate(agent.learners):
             r = reward(config, float(u[a]), next_states[a], environment.cable_length_m)
             log.rewards[k, a] = r
