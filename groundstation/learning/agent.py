@@ -73,10 +73,13 @@ class AgentConfig:
     degree: int = 2  # Chebyshev degree in the action
     gamma: float = 0.95
     k_theta: int = 7
-    # Exploration: the improvement needs it (it is what identifies Q's dependence on u), the
-    # tracking pays for it; 0.3 decaying by 1 % a step is spent by about step 300 of the
-    # line's 800 (README, "Why"), the small floor keeps long runs from drifting.
-    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(0.3, 0.99, 0.005))
+    # Exploration: 0.15 decaying by 1 % a step (about 15 random actions in all) and a small
+    # floor. More was measured worse, not better: a uniform random action over the whole
+    # interval throws the load far off, where the policy saturates and Q^h is no quadratic,
+    # and the global quadratic fit then misplaces the greedy action near the reference (line,
+    # 800 steps, ten seeds: initial 0.6 / 0.3 / 0.15 -> 4 / 9 / 10 seeds <= 0.05 m). The policy
+    # changes every k_theta steps, which varies u against the state as well.
+    epsilon: EpsilonDecay = field(default_factory=lambda: EpsilonDecay(0.15, 0.99, 0.005))
     beta: float = 1.0
     forgetting: float = 1.0
     # h_0 (see initial_theta): u_0 = k_a (k_e e_L - v_sp), and the curvature kappa of

@@ -56,7 +56,7 @@ def add_learn_parser(subparsers: Any) -> None:
         nargs=3,
         default=None,
         metavar=("INITIAL", "DECAY", "FLOOR"),
-        help="exploration max(FLOOR, INITIAL * DECAY^k) (AgentConfig: 0.3 0.99 0.005)",
+        help="exploration max(FLOOR, INITIAL * DECAY^k) (AgentConfig: 0.15 0.99 0.005)",
     )
     lspi.add_argument(
         "--max-acceleration",
@@ -78,6 +78,12 @@ def add_learn_parser(subparsers: Any) -> None:
         help="Q-function terms: those of a linear-quadratic Q even in (state, action) "
         "(AgentConfig: symmetric; the plant and reward mirror onto themselves), or all of "
         "them (lq)",
+    )
+    lspi.add_argument(
+        "--no-action-in-state",
+        action="store_true",
+        help="leave the previous action out of each axis's state (AgentConfig: in it; the "
+        "vehicle's tilt lags the action, so without it the learnt Q-function is biased)",
     )
     lspi.add_argument(
         "--step-s",
@@ -212,6 +218,8 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
             overrides["max_acceleration_m_s2"] = args.max_acceleration
         if getattr(args, "basis", None) is not None:
             overrides["symmetric_basis"] = args.basis == "symmetric"
+        if getattr(args, "no_action_in_state", False):
+            overrides["action_in_state"] = False
         if getattr(args, "h0_feedforward", None) is not None:
             overrides["initial_feedforward"] = args.h0_feedforward
             overrides["initial_acceleration_feedforward"] = args.h0_feedforward
@@ -287,6 +295,7 @@ def _learn_lspi(args: argparse.Namespace, stack: Any) -> int:
         "max_acceleration_m_s2": config.max_acceleration_m_s2,
         "h0_feedforward": [config.initial_feedforward, config.initial_acceleration_feedforward],
         "basis": "symmetric" if config.symmetric_basis else "lq",
+        "action_in_state": config.action_in_state,
         "load_rms_error_m": round(log.load_rms_error_m(), 4),
         "load_peak_error_m": round(log.load_peak_error_m(), 4),
         "learner_step_ms": round(float(np.mean(learner_ms)), 4),
