@@ -73,12 +73,15 @@ def test_agent_improves_the_load_tracking_on_the_plant() -> None:
     tracks the line better than the policy it started from (h_0 of ``initial_theta``). Not
     every seed does this well within 800 steps (see the README); this one is the CLI's
     ``--seed 1``. The naive first policy (steer towards the error only), all the LQ terms and
-    exploration from 1: the agent's first defaults."""
+    exploration from 1, without the previous action in the state: the agent's first defaults.
+    (With the previous action in the state, as the defaults have, this naive start ends
+    worse within 800 steps: 1.3-1.5 of h_0's error on seeds 0-2.)"""
     config = AgentConfig(
         initial_feedforward=0.0,
         initial_acceleration_feedforward=0.0,
         symmetric_basis=False,
         epsilon=EpsilonDecay(1.0, 0.995, 0.05),
+        action_in_state=False,
     )
     environment = PlantEnvironment(step_s=config.step_s)
     reference = make_reference("line", CENTER)
@@ -91,20 +94,23 @@ def test_agent_improves_the_load_tracking_on_the_plant() -> None:
 
 def test_agent_improves_on_the_feedforward_first_policy() -> None:
     """The defaults: h_0 already flies the reference's velocity and acceleration; 800 steps of
-    learning (symmetric basis, exploration from 0.3) improve on it for every seed, by about a
-    third on average (measured 0.66, 0.59, 0.77 of h_0's error)."""
+    learning (symmetric basis, the previous action in the state, exploration from 0.15)
+    improve on it for every seed (measured 0.54, 0.48, 0.54 of h_0's error), and the issue's target
+    holds while learning: RMS load error over the last 20 % <= 0.05 m (measured 0.041,
+    0.027, 0.039 m; without the previous action in the state 0.064, 0.028, 0.077)."""
     config = AgentConfig()
     environment = PlantEnvironment(step_s=config.step_s)
     reference = make_reference("line", CENTER)
-    ratios = []
+    ratios, tails = [], []
     for seed in (0, 1, 2):
         agent = LoadTrackingAgent(config, seed=seed)
         before = run_agent(environment, reference, agent, 400, learn=False).load_rms_error_m(1.0)
-        run_agent(environment, reference, agent, 800)
+        tails.append(run_agent(environment, reference, agent, 800).load_rms_error_m())
         after = run_agent(environment, reference, agent, 400, learn=False).load_rms_error_m(1.0)
         ratios.append(after / before)
     assert max(ratios) < 1.0, ratios
     assert float(np.mean(ratios)) < 0.75, ratios
+    assert max(tails) <= 0.05, tails
 
 
 def test_learn_lspi_cli_writes_policy_trajectory_and_plot(
