@@ -267,6 +267,15 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
                 f"{source}: vehicles: this consensus mission lists {count} vehicle(s); "
                 f"--vehicles must be 1..{count}, got {vehicles}"
             )
+        plant_data = data.get("plant")
+        shared = isinstance(plant_data, dict) and plant_data.get("load") == "shared"
+        if shared and vehicles != len(listed):
+            # The ring's slots, and so every offset, depend on how many vehicles carry it.
+            raise MissionError(
+                f"{source}: vehicles: this shared-payload mission's ring is laid out for "
+                f"{len(listed)} vehicles; fly it with --vehicles {len(listed)} (or none), or "
+                "edit its [[vehicles]] offsets"
+            )
         data = dict(data, vehicles=listed[:vehicles])
         vehicles = None
     if vehicles is not None:

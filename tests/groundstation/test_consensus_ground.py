@@ -221,3 +221,13 @@ def test_the_leaders_peak_acceleration_is_measured_along_its_trajectory() -> Non
     # The cubic's acceleration is largest at its ends: 6 d / T^2 = 0.75 m/s^2 for 2 m in 4 s.
     trajectory = cubic_chain((0.0, 0.0, -1.5), [(2.0, 0.0, -1.5)], 4.0)
     assert peak_acceleration_m_s2(trajectory) == pytest.approx(0.75, rel=0.01)
+
+
+def test_a_shared_payload_ring_is_flown_with_all_its_vehicles() -> None:
+    import pytest
+
+    from groundstation.mission import MissionError, load_mission
+
+    assert len(load_mission("consensus-payload", vehicles=4).vehicles) == 4
+    with pytest.raises(MissionError, match=r"laid out for 4 vehicles; fly it with --vehicles 4"):
+        load_mission("consensus-payload", vehicles=3)
