@@ -138,6 +138,8 @@ def _sitl(args: argparse.Namespace) -> int:
             zenoh_tls=args.zenoh_tls,
             mavlink_signing=args.mavlink_signing,
             faults=tuple(args.fault),
+            autopilot=args.autopilot,
+            px4_dir=args.px4_dir,
         )
     )
 
@@ -314,6 +316,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-tls",
         action="store_true",
         help="fresh credentials in LOGS/credentials: Zenoh over mutual TLS with access control",
+    )
+    sitl.add_argument(
+        "--autopilot",
+        choices=["sim_link", "px4", "px4-sih"],
+        default="sim_link",
+        help="who flies: sim_link (the built-in PX4 stand-in flying the plant), px4 (real PX4 "
+        "SITL firmware flying sim_link's plant over PX4's simulator interface, loads "
+        "included) or px4-sih (real PX4 with its own SIH physics, no load)",
+    )
+    sitl.add_argument(
+        "--px4-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="PX4 SITL build with bin/px4 and etc/ (a PX4 checkout's build/px4_sitl_default) "
+        "for --autopilot px4 / px4-sih (default: $LOADLIFT_PX4_DIR)",
     )
     sitl.add_argument(
         "--mavlink-signing",

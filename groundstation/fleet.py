@@ -38,13 +38,16 @@ class Fleet:
             lambda i: (
                 i in self.link.alive_vehicles()
                 and self.mode(i) not in (None, VehicleMode.CONNECTING)
+                # A vehicle's status can come before its first telemetry sample (a real
+                # autopilot's position stream starts after its heartbeat).
+                and self.link.latest(i) is not None
             ),
             timeout_s,
         )
         if missing:
             raise FleetError(
-                f"vehicle(s) {missing} not present (no liveliness token or still "
-                f"connecting to the autopilot) after {timeout_s:.0f} s"
+                f"vehicle(s) {missing} not present (no liveliness token, still connecting to "
+                f"the autopilot, or no telemetry yet) after {timeout_s:.0f} s"
             )
 
     def wait_mode(

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from groundstation import px4_sitl
 from groundstation.fault_run import FaultRun, check_faults
 from groundstation.mission import Mission, MissionError, load_mission
 from groundstation.processes import (
@@ -44,6 +45,12 @@ class SitlConfig:
     zenoh_tls: bool = False  # fresh credentials: mutual TLS and access control on Zenoh
     mavlink_signing: bool = False  # a fresh MAVLink 2 signing key for the autopilot links
     faults: tuple[str, ...] = ()  # fault SPECs (sim_link.faults grammar), @t= after first arm
+    autopilot: str = "sim_link"  # sim_link | px4 (real PX4 flying the plant, HIL) | px4-sih
+    px4_dir: Path | None = None  # PX4 SITL build (bin/px4, etc/); else $LOADLIFT_PX4_DIR
+
+
+AUTOPILOTS = ("sim_link", "px4", "px4-sih")
+PX4_READY_TIMEOUT_S = 120.0
 
 
 def _vehicle_limit_args(mission: Mission) -> list[str]:
@@ -110,6 +117,47 @@ def _secure_args(config: SitlConfig, mission: Mission, logs: Path, endpoint: str
     return secured
 
 
+def _px4_refusal(config: SitlConfig, mission: Mission) -> str | None:
+    """Why this run cannot fly real PX4 (None when it can)."""
+    if config.faults:
+        return "--fault injects faults into sim_link's built-in autopilot: use --autopilot sim_link"
+    if config.mavlink_signing:
+        return "--mavlink-signing is sim_link's; PX4 SITL's links are not signed here"
+    if mission.plant.load == "shared":
+        return (
+            f"mission {mission.name} carries a shared payload, which only --autopilot sim_link "
+            "simulates so far"
+        )
+    if len(mission.vehicles) > px4_sitl.MAX_INSTANCES:
+        return f"at most {px4_sitl.MAX_INSTANCES} PX4 instances run side by side"
+    return None
+
+
+def _px4_parameters(mission: Mission) -> dict[str, str]:
+    from sim_link.physics.params import FixedLoad, SlungLoad, preset
+    from sim_link.px4_airframe import parameter_environment
+
+    plant = mission.plant
+    load = (
+        SlungLoad(plant.load_mass_kg, plant.cable_length_m)
+        if plant.load == "slung"
+        else FixedLoad(plant.load_mass_kg, (0.0, 0.0, 0.05))
+        if plant.load == "fixed"
+        else None
+    )
+    env = parameter_environment(preset("hummingbird"), load)
+    return {name.removeprefix("PX4_PARAM_"): value for name, value in env.items()}
+
+
+def _sih_spawn_parameters(east_m: float) -> dict[str, str]:
+    """SIH's own spawn point: ``east_m`` east of home (as sim_link lays vehicles out)."""
+    from sim_link.mavlink_endpoint import Home
+
+    home = Home()
+    lat, lon, alt = home.to_global(0.0, east_m, 0.0)
+    return {"SIH_LOC_LAT0": f"{lat:.7f}", "SIH_LOC_LON0": f"{lon:.7f}", "SIH_LOC_H0": f"{alt:g}"}
+
+
 def run_sitl(config: SitlConfig) -> int:
     """The launcher; returns the process exit code."""
     try:
@@ -129,6 +177,24 @@ def run_sitl(config: SitlConfig) -> int:
             file=sys.stderr,
         )
         return 2
+    px4_dir: Path | None = None
+    if config.autopilot not in AUTOPILOTS:
+        print(
+            f"loadlift sitl: error: --autopilot must be one of {', '.join(AUTOPILOTS)}, "
+            f"got {config.autopilot!r}",
+            file=sys.stderr,
+        )
+        return 2
+    if config.autopilot != "sim_link":
+        refusal = _px4_refusal(config, mission)
+        if refusal:
+            print(f"loadlift sitl: error: {refusal}", file=sys.stderr)
+            return 2
+        try:
+            px4_dir = px4_sitl.find_px4_dir(config.px4_dir)
+        except px4_sitl.Px4Error as error:
+            print(f"loadlift sitl: error: {error}", file=sys.stderr)
+            return 2
     if config.speed != 1.0:
         print(
             "loadlift sitl: note: --speed scales the plant only; the vehicle and ground "
@@ -175,12 +241,36 @@ def run_sitl(config: SitlConfig) -> int:
         stopped last, with the first)."""
         starts = sum(1 for c in children if c.name.startswith("sim_link"))
         events = events_path if starts == 0 else logs / f"plant_events.restart{starts}.jsonl"
+        port_args = (
+            [
+                "--hil",
+                "--vehicles",
+                str(vehicles),
+                "--hil-port-base",
+                str(px4_sitl.SIMULATOR_PORT_BASE + px4_base),
+                "--offboard-port-base",
+                str(px4_sitl.OFFBOARD_PORT_BASE + px4_base),
+            ]
+            if config.autopilot == "px4"
+            else sim_link_port_args(base, vehicles)
+        )
+        plant_args = (
+            []
+            if config.autopilot == "px4"
+            else [
+                "--controller",
+                mission.plant.controller,
+                *secured.sim_link,
+                *fault_args,
+                *(["--events", str(events)] if specs else []),
+            ]
+        )
         child = spawn(
             "sim_link" if starts == 0 else f"sim_link restart {starts}",
             [
                 "-m",
                 "sim_link",
-                *sim_link_port_args(base, vehicles),
+                *port_args,
                 "--speed",
                 str(config.speed),
                 "--load",
@@ -191,11 +281,7 @@ def run_sitl(config: SitlConfig) -> int:
                 str(mission.plant.cable_length_m),
                 "--payload-ring-radius-m",
                 str(mission.plant.payload_ring_radius_m),
-                "--controller",
-                mission.plant.controller,
-                *secured.sim_link,
-                *fault_args,
-                *(["--events", str(events)] if specs else []),
+                *plant_args,
             ],
             logs,
         )
@@ -203,9 +289,46 @@ def run_sitl(config: SitlConfig) -> int:
         named["sim_link"] = child
         return child, events
 
+    px4_instances: list[px4_sitl.Px4Instance] = []
+    px4_base = 0
+    if px4_dir is not None:
+        try:
+            px4_base = px4_sitl.free_instance_base(vehicles)
+        except px4_sitl.Px4Error as error:
+            print(f"loadlift sitl: error: {error}", file=sys.stderr)
+            return 1
+
+    def start_px4() -> None:
+        """N PX4 instances; each one's local frame moved onto the common arena frame."""
+        assert px4_dir is not None
+        from sim_link.mavlink_endpoint import Home
+
+        sih = config.autopilot == "px4-sih"
+        parameters = {} if sih else _px4_parameters(mission)
+        for index in range(vehicles):
+            spawn_point = _sih_spawn_parameters(2.0 * index) if sih else {}
+            px4_instances.append(
+                px4_sitl.start_instance(
+                    px4_dir,
+                    px4_base + index,
+                    logs / f"px4-{index}",
+                    px4_sitl.MODEL_SIH if sih else px4_sitl.MODEL_HIL,
+                    {**parameters, **spawn_point},
+                )
+            )
+        px4_sitl.wait_ready(px4_instances, min(config.timeout_s, PX4_READY_TIMEOUT_S))
+        home = Home()
+        for instance in px4_instances:
+            px4_sitl.set_global_origin(
+                instance.instance, home.latitude_deg, home.longitude_deg, home.altitude_m
+            )
+
     try:
-        plant, _ = start_plant()
-        wait_plant_ready(plant, config.timeout_s)
+        if config.autopilot != "px4-sih":
+            plant, _ = start_plant()
+            wait_plant_ready(plant, config.timeout_s)
+        if px4_dir is not None:
+            start_px4()
         if specs:
             fault_run = FaultRun(
                 specs, [v.id for v in mission.vehicles], fault_port, events_path, observer
@@ -225,7 +348,9 @@ def run_sitl(config: SitlConfig) -> int:
                     "--id",
                     str(vehicle_id),
                     "--autopilot",
-                    f"udpin://0.0.0.0:{base + index}",
+                    px4_instances[index].offboard_url
+                    if px4_instances
+                    else f"udpin://0.0.0.0:{base + index}",
                     *(secured.vehicles.get(vehicle_id) or ["--zenoh-connect", endpoint]),
                     *observer_args,
                     *_vehicle_limit_args(mission),
@@ -271,6 +396,12 @@ def run_sitl(config: SitlConfig) -> int:
                         f"{child.name} exited with code {child.popen.returncode} "
                         f"during the mission:\n{child.tail()}"
                     )
+            for instance in px4_instances:
+                if instance.popen.poll() is not None:
+                    raise RuntimeError(
+                        f"PX4 instance {instance.instance} exited with code "
+                        f"{instance.popen.returncode} during the mission:\n{instance.tail()}"
+                    )
             if station.popen.poll() is not None and (
                 fault_run is None or fault_run.finished(station)
             ):
@@ -301,14 +432,20 @@ def run_sitl(config: SitlConfig) -> int:
     except KeyboardInterrupt:
         interrupted = True
         summary = {"ok": False, "mission": mission.name, "error": "interrupted"}
-    except RuntimeError as error:
+    except RuntimeError as error:  # px4_sitl.Px4Error too
         summary = {"ok": False, "mission": mission.name, "error": str(error)}
     finally:
         # A second Ctrl-C must not cut the cleanup short: the children have their own sessions
         # and would be left running.
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        for child in reversed(children):  # ground station first, the plant last
+        plant_children = [c for c in children if c.name.startswith("sim_link")]
+        for child in reversed(children):  # ground station first, then the vehicles
+            if child not in plant_children:
+                child.stop()
+        for instance in px4_instances:  # the autopilots before the plant they fly
+            instance.stop()
+        for child in plant_children:
             child.stop()
         signal.signal(signal.SIGINT, previous_int)
         signal.signal(signal.SIGTERM, previous)
@@ -317,6 +454,7 @@ def run_sitl(config: SitlConfig) -> int:
                 summary.update(fault_run.report(config.record_path))
             finally:
                 fault_run.close()
+    summary["autopilot"] = config.autopilot
     summary["logs"] = str(logs)
     if config.json_output:
         print(json.dumps(summary))

@@ -10,6 +10,8 @@ from pathlib import Path
 
 from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains, gains_from_dict
+from sim_link.hil import HilConfig, SensorNoise
+from sim_link.hil import main as hil_main
 from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import PRESETS
 from sim_link.physics.shared_payload import SharedPayload
@@ -175,6 +177,27 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="accept live fault SPECs (no @t=) as UDP datagrams on 127.0.0.1:PORT",
     )
+    hil = parser.add_argument_group(
+        "HIL (--hil)",
+        "sim_link as PX4's simulator: real PX4 firmware (PX4_SIM_MODEL=none_iris) connects to "
+        "TCP 4560+i and flies the plant in lockstep; the load goes to the vehicle process",
+    )
+    hil.add_argument(
+        "--hil",
+        action="store_true",
+        help="serve PX4's simulator_mavlink interface instead of the built-in flight controller",
+    )
+    hil.add_argument(
+        "--hil-port-base", type=int, default=4560, help="TCP port PX4 instance 0 connects to"
+    )
+    hil.add_argument(
+        "--sensor-noise",
+        type=float,
+        default=1.0,
+        metavar="SCALE",
+        help="scale of the sensor noise and bias model (0: ideal sensors)",
+    )
+    hil.add_argument("--seed", type=int, default=0, help="random seed of the sensor noise")
     parser.add_argument(
         "--events",
         type=Path,
@@ -251,13 +274,58 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
     )
 
 
+_NOT_WITH_HIL = {
+    "controller": "PX4 is the flight controller",
+    "gains": "PX4 is the flight controller",
+    "fault": "faults are injected by the built-in autopilot",
+    "fault_port": "faults are injected by the built-in autopilot",
+    "mavlink_signing_key": "PX4 signs its own links",
+    "events": "the event log is the built-in autopilot's",
+}
+
+
+def hil_config_from_args(args: argparse.Namespace) -> HilConfig:
+    for name, why in _NOT_WITH_HIL.items():
+        value = getattr(args, name)
+        if value not in (None, [], ()):
+            option = "--" + name.replace("_", "-")
+            raise ValueError(f"{option} does not apply with --hil ({why})")
+    if args.load == SHARED:
+        raise ValueError("--load shared is not available with --hil yet")
+    lat, lon, alt = args.home
+    return HilConfig(
+        vehicles=args.vehicles,
+        speed=args.speed,
+        preset=args.preset,
+        load=LoadKind(args.load),
+        load_mass_kg=0.1 if args.load_mass_kg is None else args.load_mass_kg,
+        cable_length_m=0.6 if args.cable_length_m is None else args.cable_length_m,
+        fixed_load_position_frd_m=args.fixed_load_position_frd_m,
+        home=Home(lat, lon, alt),
+        spacing_m=args.spacing_m,
+        hil_port_base=args.hil_port_base,
+        load_host=args.remote_host,
+        load_port_base=args.offboard_port_base,
+        noise=SensorNoise().scaled(args.sensor_noise),
+        seed=args.seed,
+        duration_s=args.duration_s,
+    )
+
+
 def cli(argv: Sequence[str] | None = None) -> int:
     try:
-        config = config_from_args(argv)
+        args = build_parser().parse_args(argv)
+        if args.hil:
+            hil_config = hil_config_from_args(args)
+        else:
+            config = config_from_args(argv)
     except ValueError as error:
         print(f"sim_link: error: {error}", file=sys.stderr)
         return 2
     try:
+        if args.hil:
+            hil_main(hil_config)
+            return 0
         main(config)
     except OSError as error:
         print(f"sim_link: error: {error}", file=sys.stderr)
