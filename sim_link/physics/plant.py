@@ -291,7 +291,7 @@ class Plant:
         self.t_s += self.dt_s
         return self.state
 
-    def step_motors(self, rotor_speed_cmd_rad_s: Sequence[float]) -> VehicleState:
+    def step_motors(self, rotor_speed_cmd_rad_s: Sequence[float] | np.ndarray) -> VehicleState:
         """Advance one dt with four rotor speed commands (first-order lag, clamped to limits)."""
         self._input[:] = rotor_speed_cmd_rad_s
         if not np.all(np.isfinite(self._input)):
