@@ -19,6 +19,7 @@ _BENCH_RANGES: dict[str, list[tuple[str, float, float]]] = {
     "fuzz": [("cases", 1, 10_000_000), ("live_cases", 0, 1_000_000)],
     "soak": [("vehicles", 1, 16), ("soak_s", 1.0, 86_400.0), ("soak_rate_hz", 1.0, 1000.0)],
     "link-faults": [("loss", 0.0, 100.0), ("latency_ms", 0.0, 5000.0)],
+    "hil": [("duration_s", 1.0, 3600.0)],
 }
 
 
@@ -47,6 +48,23 @@ def _bench(args: argparse.Namespace) -> int:
             result = bench_link(args.vehicles, args.duration_s, args.rate_hz, args.secure)
         except (RuntimeError, ValueError) as error:
             print(f"loadlift bench link: error: {error}", file=sys.stderr)
+            return 1
+    elif args.target == "hil":
+        from groundstation.bench_hil import bench_hil
+        from groundstation.px4_sitl import MAX_INSTANCES, Px4Error
+
+        counts = args.px4_instances
+        if not counts or any(not 1 <= n <= MAX_INSTANCES for n in counts):
+            print(
+                f"loadlift bench hil: error: --px4-instances must list counts in "
+                f"[1, {MAX_INSTANCES}], got {counts}",
+                file=sys.stderr,
+            )
+            return 2
+        try:
+            result = bench_hil(counts, args.duration_s, args.px4_dir)
+        except (Px4Error, RuntimeError, OSError) as error:
+            print(f"loadlift bench hil: error: {error}", file=sys.stderr)
             return 1
     else:
         from groundstation.fault_bench import run_fault_bench
@@ -208,6 +226,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--secure",
         action="store_true",
         help="Zenoh mutual TLS + access control and MAVLink signing (docs/security.md)",
+    )
+    hil = benchmark(
+        "hil",
+        "real PX4 SITL flying sim_link's plant (HIL, lockstep): real-time factor, sensor "
+        "rate, lockstep round trip, for each number of PX4 instances",
+    )
+    hil.add_argument(
+        "--px4-instances",
+        type=lambda text: [int(v) for v in text.split(",")],
+        default=[1, 4],
+        metavar="N,N",
+        help="fleet sizes to measure, comma-separated (default: 1,4)",
+    )
+    hil.add_argument("--duration-s", type=float, default=20.0, help="measured time per size")
+    hil.add_argument(
+        "--px4-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="PX4 SITL build with bin/px4 and etc/ (default: $LOADLIFT_PX4_DIR)",
     )
     from groundstation.fault_cli import add_fault_bench_options
 

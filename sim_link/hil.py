@@ -30,6 +30,7 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -233,6 +234,9 @@ class HilInstance:
         self.load_remote = (config.load_host, config.load_port_base + index)
         self.lockstep = False  # True once PX4 has answered a sensor sample
         self.answered = True
+        self._sent_perf_s = math.nan  # when the latest sensor sample went out
+        # Lockstep round trips: sensor sample out to PX4's motor outputs back, s.
+        self.round_trips_s: deque[float] = deque(maxlen=100_000)
         self.armed = False
         self.previous_velocity = np.array(self.plant.state_vector[dyn.VX : dyn.VX + 3])
         self._field_ned = earth_field_ned_gauss()
@@ -287,6 +291,8 @@ class HilInstance:
         self.armed = bool(message.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         self.rotor_command_rad_s = rotor_speed_command(controls, self.rotor_speed_max_rad_s)
         self.stats.actuator_messages += 1
+        if not self.answered and math.isfinite(self._sent_perf_s):
+            self.round_trips_s.append(time.perf_counter() - self._sent_perf_s)
         self.lockstep = True
         self.answered = True
 
@@ -359,6 +365,7 @@ class HilInstance:
         if tick % _STATE_PERIOD_TICKS == 0:
             self._send_state(usec, x, rotation, acceleration)
         self.answered = not self.lockstep
+        self._sent_perf_s = time.perf_counter()
 
     def _send_gps(self, usec: int, x: np.ndarray) -> None:
         noise = self.config.noise
