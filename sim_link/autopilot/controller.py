@@ -1,5 +1,6 @@
 """A PX4-like multicopter cascade: position P, velocity PID, thrust vector, attitude P, rate PID,
-mixer (PX4's mc_pos_control and mc_att_control structure; seed section 3.1 for the cascade idea).
+mixer (PX4's mc_pos_control and mc_att_control structure, and its control allocator's sequential
+desaturation; seed section 3.1 for the cascade idea).
 
 The gains are SI (accelerations per unit error), not PX4's normalized units; the defaults follow
 PX4's default values where the two agree in meaning (MPC_XY_P, MPC_XY_VEL_*_ACC, MPC_Z_*,
@@ -90,6 +91,7 @@ class ControllerGains:
     idle_rotor_speed_fraction: float = 0.1  # armed on ground, of the maximum rotor speed
     minimum_thrust_fraction: float = 0.02  # of the maximum total thrust, in flight
     rate_hz: float = 250.0  # controller rate (>= 250 Hz like PX4's attitude loop)
+    airmode: float = 0.0  # MC_AIRMODE: 0 disabled (PX4's default), 1 roll/pitch, 2 roll/pitch/yaw
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -102,6 +104,8 @@ class ControllerGains:
             raise ValueError(f"tilt_max_rad must be in (0, pi/2), got {self.tilt_max_rad}")
         if self.rate_hz < 50.0:
             raise ValueError(f"rate_hz must be >= 50, got {self.rate_hz}")
+        if self.airmode not in (0.0, 1.0, 2.0):
+            raise ValueError(f"airmode must be 0, 1 or 2 (MC_AIRMODE), got {self.airmode}")
 
 
 # Controller parameter vector layout.
@@ -130,7 +134,8 @@ C_MIX_INV = 41  # 16, inverse allocation, row major: rotor thrusts from [T, tx, 
 C_KT = 57
 C_W_MIN = 58
 C_W_MAX = 59
-NC = 60
+C_AIRMODE = 60  # MC_AIRMODE: 0 off, 1 roll/pitch, 2 roll/pitch/yaw
+NC = 61
 
 
 def pack_controller(params: QuadrotorParams, gains: ControllerGains) -> np.ndarray:
@@ -183,6 +188,7 @@ def pack_controller(params: QuadrotorParams, gains: ControllerGains) -> np.ndarr
     c[C_KT] = params.thrust_coefficient_n_s2
     c[C_W_MIN] = params.rotor_speed_min_rad_s
     c[C_W_MAX] = params.rotor_speed_max_rad_s
+    c[C_AIRMODE] = gains.airmode
     return c
 
 
@@ -197,44 +203,104 @@ def new_controller_state() -> np.ndarray:
     return np.zeros(NCS)
 
 
+# Allocation axes: columns of the inverse allocation (rotor thrusts from [T, tx, ty, tz]).
+_AXIS_THRUST = 0
+_AXIS_ROLL = 1
+_AXIS_PITCH = 2
+_AXIS_YAW = 3
+# PX4 (ControlAllocationSequentialDesaturation): while yaw is fitted in, the rotors' upper limit
+# is raised by this share of their range, and the collective then comes down to make room, so
+# yaw keeps some authority at full thrust.
+_YAW_MARGIN = 0.15
+# Rotors whose share of an axis is below this fraction of the largest share are not used to
+# desaturate along it (as PX4: weakly effective rotors would ask for huge moves).
+_WEAK_SHARE = 0.2
+
+
+@njit(cache=True)
+def _desaturation_gain(
+    c: np.ndarray, axis: int, rotor_n: np.ndarray, min_n: float, max_n: float
+) -> float:
+    """How far to move along ``axis`` [N or N m] to bring the rotor thrusts ``rotor_n`` [N]
+    back into [min_n, max_n]: the largest move needed down plus the largest needed up, so with
+    rotors past both limits the move splits the difference."""
+    largest = 0.0
+    for i in range(4):
+        largest = max(largest, abs(c[C_MIX_INV + 4 * i + axis]))
+    move_down = 0.0
+    move_up = 0.0
+    for i in range(4):
+        share = c[C_MIX_INV + 4 * i + axis]
+        if abs(share) < _WEAK_SHARE * largest:
+            continue
+        move = 0.0
+        if rotor_n[i] < min_n:
+            move = (min_n - rotor_n[i]) / share
+        elif rotor_n[i] > max_n:
+            move = (max_n - rotor_n[i]) / share
+        move_down = min(move_down, move)
+        move_up = max(move_up, move)
+    return move_down + move_up
+
+
+@njit(cache=True)
+def _desaturate(
+    c: np.ndarray, axis: int, rotor_n: np.ndarray, min_n: float, max_n: float, down_only: bool
+) -> None:
+    """Move the rotor thrusts along one axis to reduce their saturation: the full move, then
+    half of what is still needed (balances rotors left past opposite limits). ``down_only``
+    never moves up (the collective without airmode)."""
+    for weight in (1.0, 0.5):
+        move = weight * _desaturation_gain(c, axis, rotor_n, min_n, max_n)
+        if down_only and move > 0.0:
+            return
+        for i in range(4):
+            rotor_n[i] += move * c[C_MIX_INV + 4 * i + axis]
+
+
+@njit(cache=True)
+def allocate(c: np.ndarray, thrust_n: float, torque_n_m: np.ndarray, rotor_n: np.ndarray) -> None:
+    """Rotor thrusts ``rotor_n`` [N] for a collective thrust [N] and body torque [N m], within
+    the rotor limits, in PX4's multicopter order (sequential desaturation): roll, pitch and
+    collective first, desaturated, then as much yaw as still fits, so yaw is reduced, never
+    dropped whole. ``c[C_AIRMODE]`` is MC_AIRMODE: 0 (PX4's default) the collective only comes
+    down to make room, 1 it also rises for roll and pitch, 2 for yaw as well."""
+    min_n = c[C_KT] * c[C_W_MIN] ** 2
+    max_n = c[C_KT] * c[C_W_MAX] ** 2
+    airmode = int(c[C_AIRMODE])
+    for i in range(4):
+        base = C_MIX_INV + 4 * i
+        rotor_n[i] = c[base] * thrust_n + c[base + 1] * torque_n_m[0] + c[base + 2] * torque_n_m[1]
+        if airmode == 2:
+            rotor_n[i] += c[base + 3] * torque_n_m[2]
+    if airmode == 0:
+        _desaturate(c, _AXIS_THRUST, rotor_n, min_n, max_n, True)
+        # What less collective cannot fix comes out of roll, then pitch.
+        _desaturate(c, _AXIS_ROLL, rotor_n, min_n, max_n, False)
+        _desaturate(c, _AXIS_PITCH, rotor_n, min_n, max_n, False)
+    else:
+        _desaturate(c, _AXIS_THRUST, rotor_n, min_n, max_n, False)
+    if airmode == 2:
+        # What the collective could not fix comes out of yaw.
+        _desaturate(c, _AXIS_YAW, rotor_n, min_n, max_n, False)
+    else:
+        for i in range(4):
+            rotor_n[i] += c[C_MIX_INV + 4 * i + _AXIS_YAW] * torque_n_m[2]
+        yaw_max_n = max_n + _YAW_MARGIN * (max_n - min_n)
+        _desaturate(c, _AXIS_YAW, rotor_n, min_n, yaw_max_n, False)
+        _desaturate(c, _AXIS_THRUST, rotor_n, min_n, max_n, True)
+    for i in range(4):
+        rotor_n[i] = min(max(rotor_n[i], min_n), max_n)
+
+
 @njit(cache=True)
 def _mix(c: np.ndarray, thrust: float, torque: np.ndarray, wcmd: np.ndarray) -> None:
-    """Rotor speed commands for a thrust and torque, giving up yaw first, then collective."""
-    fmin = c[C_KT] * c[C_W_MIN] ** 2
-    fmax = c[C_KT] * c[C_W_MAX] ** 2
-    f = np.empty(4)
-    yaw_scale = 1.0
-    for _attempt in range(2):
-        lo = 1e30
-        hi = -1e30
-        for i in range(4):
-            base = C_MIX_INV + 4 * i
-            f[i] = (
-                c[base] * thrust
-                + c[base + 1] * torque[0]
-                + c[base + 2] * torque[1]
-                + c[base + 3] * torque[2] * yaw_scale
-            )
-            lo = min(lo, f[i])
-            hi = max(hi, f[i])
-        if lo >= fmin and hi <= fmax:
-            break
-        yaw_scale = 0.0
-    lo = min(f[0], f[1], f[2], f[3])
-    hi = max(f[0], f[1], f[2], f[3])
-    # Keep roll and pitch authority by shifting the collective when one side saturates.
-    if hi - lo <= fmax - fmin:
-        if lo < fmin:
-            shift = fmin - lo
-        elif hi > fmax:
-            shift = fmax - hi
-        else:
-            shift = 0.0
-        for i in range(4):
-            f[i] += shift
+    """Rotor speed commands [rad/s] for a collective thrust [N] and body torque [N m]
+    (``allocate``)."""
+    rotor_n = np.empty(4)
+    allocate(c, thrust, torque, rotor_n)
     for i in range(4):
-        fi = min(max(f[i], fmin), fmax)
-        wcmd[i] = math.sqrt(fi / c[C_KT])
+        wcmd[i] = math.sqrt(rotor_n[i] / c[C_KT])
 
 
 @njit(cache=True)

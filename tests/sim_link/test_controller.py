@@ -143,6 +143,86 @@ def test_mixer_saturates_gracefully() -> None:
     assert (hummingbird.rotor_spin_directions() * km * wcmd**2).sum() == pytest.approx(0.003)
 
 
+def _wrench(thrusts: np.ndarray) -> np.ndarray:
+    """[T, tx, ty, tz] the hummingbird's rotors make with these thrusts [N]."""
+    positions = hummingbird.rotor_positions_frd_m()
+    ratio = hummingbird.yaw_moment_coefficient_n_m_s2 / hummingbird.thrust_coefficient_n_s2
+    return np.array(
+        [
+            thrusts.sum(),
+            (-positions[:, 1] * thrusts).sum(),
+            (positions[:, 0] * thrusts).sum(),
+            (hummingbird.rotor_spin_directions() * ratio * thrusts).sum(),
+        ]
+    )
+
+
+ROTOR_THRUST_MAX_N = hummingbird.thrust_coefficient_n_s2 * hummingbird.rotor_speed_max_rad_s**2
+
+
+def _allocated(thrust_n: float, torque_n_m, airmode: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    c = ctl.pack_controller(hummingbird, ctl.ControllerGains(airmode=airmode))
+    thrusts = np.empty(4)
+    ctl.allocate(c, thrust_n, np.asarray(torque_n_m, dtype=float), thrusts)
+    return thrusts, _wrench(thrusts)
+
+
+def test_allocation_reduces_yaw_to_what_fits_instead_of_dropping_it() -> None:
+    # Hover thrust (0.6 kg) with a full-rate yaw demand (12/s^2 x 200 deg/s x Iz ~ 0.3 N m):
+    # the slow pair would need negative thrust. Roll, pitch and collective are kept exactly;
+    # yaw gets what the slow pair can give down to zero thrust (about 0.144 N m).
+    hover_n = 0.6 * 9.80665
+    thrusts, wrench = _allocated(hover_n, (0.02, -0.01, 0.3))
+    assert np.all(thrusts >= 0.0) and np.all(thrusts <= ROTOR_THRUST_MAX_N)
+    assert wrench[:3] == pytest.approx((hover_n, 0.02, -0.01), abs=1e-9)
+    assert 0.1 < wrench[3] < 0.3
+    assert thrusts.min() == pytest.approx(0.0, abs=1e-9)  # as much yaw as fits
+    # Pure yaw, either sign: the slow pair at zero thrust, the fast pair at twice hover.
+    for sign in (1.0, -1.0):
+        thrusts, wrench = _allocated(hover_n, (0.0, 0.0, sign * 0.3))
+        assert wrench[:3] == pytest.approx((hover_n, 0.0, 0.0), abs=1e-9)
+        assert sorted(thrusts) == pytest.approx([0.0, 0.0, hover_n / 2, hover_n / 2], abs=1e-9)
+        assert sign * wrench[3] > 0.14
+
+
+def test_allocation_at_full_thrust_keeps_roll_pitch_then_yaw_from_the_collective() -> None:
+    # 45 N of 50 N with a roll and pitch demand that pushes a rotor past its maximum, plus yaw:
+    # the collective comes down so roll and pitch are met exactly, and yaw is reduced (PX4 lets
+    # yaw use 15 % of the rotor range over the top, then takes that off the collective).
+    demand_n = 45.0
+    _, no_yaw = _allocated(demand_n, (0.6, 0.5, 0.0))
+    assert no_yaw[1:] == pytest.approx((0.6, 0.5, 0.0), abs=1e-9)
+    assert no_yaw[0] < demand_n
+    for yaw_n_m in (0.6, -0.6):
+        thrusts, wrench = _allocated(demand_n, (0.6, 0.5, yaw_n_m))
+        assert np.all(thrusts >= 0.0) and np.all(thrusts <= ROTOR_THRUST_MAX_N + 1e-9)
+        assert wrench[1:3] == pytest.approx((0.6, 0.5), abs=1e-9)
+        assert wrench[0] < no_yaw[0]
+        assert 0.15 < wrench[3] / yaw_n_m < 0.9
+        assert thrusts.max() == pytest.approx(ROTOR_THRUST_MAX_N, abs=1e-9)
+
+
+def test_allocation_without_airmode_never_raises_the_collective() -> None:
+    # Near-zero thrust and a roll demand the rotors cannot make without more collective:
+    # airmode off (PX4's default) gives up roll, MC_AIRMODE=1 raises the collective instead.
+    thrusts, wrench = _allocated(1.0, (0.5, 0.0, 0.0))
+    assert np.all(thrusts >= 0.0)
+    assert wrench[0] == pytest.approx(1.0, abs=1e-9)
+    assert 0.0 < wrench[1] < 0.5
+    assert wrench[2] == pytest.approx(0.0, abs=1e-9)
+    thrusts, wrench = _allocated(1.0, (0.5, 0.0, 0.0), airmode=1.0)
+    assert np.all(thrusts >= 0.0)
+    assert wrench[0] > 1.0
+    assert wrench[1] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_allocation_leaves_demands_that_fit_unchanged() -> None:
+    demand = (6.0, 0.05, -0.04, 0.03)
+    for airmode in (0.0, 1.0, 2.0):
+        _, wrench = _allocated(demand[0], demand[1:], airmode)
+        assert wrench == pytest.approx(demand, abs=1e-12)
+
+
 def test_batch_rollouts_match_the_single_vehicle_loop() -> None:
     rollout = BatchRollout(hummingbird, REFERENCE_SLUNG_LOAD, sample_period_s=0.02)
     t = np.arange(0.0, 3.0, 0.02)
@@ -165,5 +245,7 @@ def test_gains_and_rollout_arguments_are_validated() -> None:
         ctl.ControllerGains(velocity_p_xy=math.nan)
     with pytest.raises(ValueError, match="tilt_max_rad"):
         ctl.ControllerGains(tilt_max_rad=2.0)
+    with pytest.raises(ValueError, match="airmode"):
+        ctl.ControllerGains(airmode=0.5)
     with pytest.raises(ValueError, match="sample_period_s"):
         BatchRollout(hummingbird, sample_period_s=0.0105)
