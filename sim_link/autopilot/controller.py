@@ -461,6 +461,9 @@ def controller_update(
         norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         bz = np.array([-f0 / norm, -f1 / norm, -f2 / norm])
         thrust = c[C_MASS] * norm
+        # A yaw setpoint is taken as it comes, as PX4 takes offboard trajectory setpoints:
+        # MPC_YAWRAUTO_MAX (60 deg/s) and MPC_YAWRAUTO_ACC slew only its auto missions, goto
+        # and orbit; here MC_YAW_P and MC_YAWRATE_MAX (below) bound the turn.
         yaw_sp = sp[SP_YAW]
         if math.isfinite(yaw_sp):
             cs[CS_YAW_HOLD] = yaw_sp

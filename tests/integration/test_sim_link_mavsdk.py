@@ -287,6 +287,64 @@ def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
     ], modes
 
 
+@pytest.mark.timeout(90)
+def test_offboard_position_yaw_step_turns_like_px4(sim, aio) -> None:
+    """Issue 16: a position setpoint with yaw 90 deg, as PX4's offboard tests send it. The yaw
+    demand saturates the rotors at hover (about 12 % thrust); PX4's allocation turns with the
+    yaw that fits, so the heading gets there and the position holds."""
+    yaw_deg = 90.0
+
+    async def scenario() -> dict:
+        async with aio.drone(sim.ports.offboard_remote()) as (_sdk, drone):
+            action, tel, off = ActionAsync(drone), TelemetryAsync(drone), OffboardAsync(drone)
+            await tel.set_rate_position_velocity_ned(50.0)
+            await tel.set_rate_attitude_quaternion(50.0)
+            rec = _Recorder(tel)
+            await _takeoff(aio, action, tel, 1.5)
+            here = rec.last_pv().position
+            target = (here.north_m, here.east_m, -1.5)
+            await off.set_position_ned(PositionNedYaw(*target, 0.0))
+            await off.start()
+            await aio.first_matching(
+                tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3
+            )
+            await asyncio.sleep(1.0)
+            t0 = time.monotonic()
+            await off.set_position_ned(PositionNedYaw(*target, yaw_deg))
+            await asyncio.sleep(10.0)
+            t1 = time.monotonic()
+            await off.stop()
+            rec.stop()
+            return {
+                "target": target,
+                "attitude": [(t - t0, _euler_deg(q)) for t, q in rec.att if t0 <= t <= t1],
+                "positions": [
+                    (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+                    for pv in rec.since(rec.pv, t0, t1)
+                ],
+            }
+
+    r = aio.run(scenario(), 75)
+    attitude = r["attitude"]
+    assert attitude and attitude[-1][0] > 9.0, "no attitude telemetry through the turn"
+    errors = [(t, abs(_wrap_deg(yaw - yaw_deg))) for t, (_roll, _pitch, yaw) in attitude]
+    reached = next((t for t, error in errors if error < 5.0), math.inf)
+    after = [error for t, error in errors if t >= reached]
+    worst_tilt = max(max(abs(roll), abs(pitch)) for _t, (roll, pitch, _yaw) in attitude)
+    drift = max(math.dist(p, r["target"]) for p in r["positions"])
+    print(
+        f"yaw step {yaw_deg:.0f} deg: within 5 deg after {reached:.2f} s, then at most "
+        f"{max(after, default=math.nan):.2f} deg off; tilt <= {worst_tilt:.2f} deg; "
+        f"position within {drift:.3f} m"
+    )
+    assert reached < 8.0, errors[-1]
+    # Settled, not passing through: it stays there (overshoot included).
+    assert max(after) < 5.0, max(after)
+    # The turn is yaw only: level and on the spot (PX4's offboard tests accept 0.3 m).
+    assert worst_tilt < 5.0, worst_tilt
+    assert drift < 0.3, drift
+
+
 @pytest.mark.timeout(60)
 def test_offboard_refused_without_setpoints(sim, gcs, aio, mav) -> None:
     mavlink = mav.dialect
