@@ -46,6 +46,22 @@ def test_position_step_settles_within_px4_offboard_tolerance() -> None:
     assert state.euler_rad[2] == pytest.approx(math.radians(45), abs=math.radians(2))
 
 
+def test_yaw_step_at_hover_turns_with_the_yaw_that_fits() -> None:
+    # Issue 16: at hover (12 % thrust) a 90 deg step saturates the rotors; the allocation turns
+    # with what fits instead of not turning at all.
+    vehicle = hovering()
+    vehicle.set_setpoint(position_setpoint(0.0, 0.0, -1.5, yaw=math.radians(90)))
+    errors_deg = []
+    for _ in range(300):
+        vehicle.advance(10)
+        errors_deg.append(abs(math.degrees(vehicle.state.euler_rad[2]) - 90.0))
+    reached_s = 0.01 * (1 + next(k for k, error in enumerate(errors_deg) if error < 5.0))
+    assert reached_s < 1.5, reached_s
+    assert max(errors_deg[int(reached_s / 0.01) :]) < 5.0
+    assert errors_deg[-1] < 0.5
+    assert np.allclose(vehicle.state.position_ned_m, (0.0, 0.0, -1.5), atol=0.02)
+
+
 def test_velocity_setpoint_tracks_and_acceleration_feedforward_accelerates() -> None:
     sp = ctl.new_setpoint(ctl.SetpointMode.TRAJECTORY)
     sp[ctl.SP_VEL : ctl.SP_VEL + 3] = (1.0, 0.5, 0.0)
