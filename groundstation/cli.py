@@ -20,6 +20,7 @@ _BENCH_RANGES: dict[str, list[tuple[str, float, float]]] = {
     "soak": [("vehicles", 1, 16), ("soak_s", 1.0, 86_400.0), ("soak_rate_hz", 1.0, 1000.0)],
     "link-faults": [("loss", 0.0, 100.0), ("latency_ms", 0.0, 5000.0)],
     "hil": [("duration_s", 1.0, 3600.0)],
+    "autopilots": [],
 }
 
 
@@ -65,6 +66,15 @@ def _bench(args: argparse.Namespace) -> int:
             result = bench_hil(counts, args.duration_s, args.px4_dir)
         except (Px4Error, RuntimeError, OSError) as error:
             print(f"loadlift bench hil: error: {error}", file=sys.stderr)
+            return 1
+    elif args.target == "autopilots":
+        from groundstation.bench_autopilots import bench_autopilots
+        from groundstation.px4_sitl import Px4Error
+
+        try:
+            result = bench_autopilots(args.px4_dir, args.plot)
+        except (Px4Error, RuntimeError, OSError) as error:
+            print(f"loadlift bench autopilots: error: {error}", file=sys.stderr)
             return 1
     else:
         from groundstation.fault_bench import run_fault_bench
@@ -246,6 +256,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="PX4 SITL build with bin/px4 and etc/ (default: $LOADLIFT_PX4_DIR)",
+    )
+    autopilots = benchmark(
+        "autopilots",
+        "sim_link's PX4 stand-in against real PX4 on the same plant: the reference maneuver "
+        "(cubic and dp) through the stack, a 1 m north and a 90 deg yaw step",
+    )
+    autopilots.add_argument(
+        "--px4-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="PX4 SITL build with bin/px4 and etc/ (default: $LOADLIFT_PX4_DIR)",
+    )
+    autopilots.add_argument(
+        "--plot", type=Path, default=None, metavar="PATH.png", help="step responses and bars"
     )
     from groundstation.fault_cli import add_fault_bench_options
 

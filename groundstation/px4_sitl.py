@@ -18,7 +18,7 @@ import signal
 import socket
 import subprocess
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -308,3 +308,97 @@ def set_global_origin(
         f"PX4 instance {instance} did not take the fleet origin ({latitude_deg:.7f}, "
         f"{longitude_deg:.7f}) within {timeout_s:.0f} s on UDP {target[1]}"
     )
+
+
+def hummingbird_parameters(load: str = "slung") -> dict[str, str]:
+    """The airframe parameters (``sim_link.px4_airframe``) for the reference vehicle with the
+    reference load (``slung``), the reference fixed load (``fixed``) or none."""
+    from sim_link.physics.params import REFERENCE_SLUNG_LOAD, FixedLoad, Load, hummingbird
+    from sim_link.px4_airframe import parameter_environment
+
+    loads: dict[str, Load | None] = {
+        "slung": REFERENCE_SLUNG_LOAD,
+        "fixed": FixedLoad(0.1, (0.0, 0.0, 0.05)),
+        "none": None,
+    }
+    env = parameter_environment(hummingbird, loads[load])
+    return {name.removeprefix("PX4_PARAM_"): value for name, value in env.items()}
+
+
+@contextlib.contextmanager
+def px4_on_the_plant(
+    px4_dir: Path,
+    logs: Path,
+    *,
+    vehicles: int = 1,
+    speed: float = 1.0,
+    load: str = "slung",
+    extra_env: Mapping[str, str] | None = None,
+) -> Iterator[list[Px4Instance]]:
+    """``python -m sim_link --hil`` and ``vehicles`` real PX4 instances flying it, each one's
+    local frame on the plant's arena frame; everything ends on leaving the block."""
+    import sys
+
+    from sim_link.mavlink_endpoint import Home
+
+    base = free_instance_base(vehicles)
+    logs.mkdir(parents=True, exist_ok=True)
+    log_path = logs / "sim_link.log"
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
+    with log_path.open("w") as log:
+        plant = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "sim_link",
+                "--hil",
+                "--vehicles",
+                str(vehicles),
+                "--load",
+                load,
+                "--hil-port-base",
+                str(SIMULATOR_PORT_BASE + base),
+                "--offboard-port-base",
+                str(OFFBOARD_PORT_BASE + base),
+                "--speed",
+                str(speed),
+            ],
+            cwd=REPO_ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=log,
+            start_new_session=True,
+        )
+    instances: list[Px4Instance] = []
+    try:
+        deadline = time.monotonic() + 120.0
+        while "; ready after " not in log_path.read_text(errors="replace"):
+            if plant.poll() is not None or time.monotonic() > deadline:
+                raise Px4Error(f"sim_link --hil did not start:\n{log_path.read_text()[-1500:]}")
+            time.sleep(0.05)
+        parameters = hummingbird_parameters(load)
+        for i in range(vehicles):
+            instances.append(
+                start_instance(
+                    px4_dir, base + i, logs / f"px4-{i}", MODEL_HIL, parameters, extra_env
+                )
+            )
+        wait_ready(instances, 120.0)
+        home = Home()
+        for instance in instances:
+            set_global_origin(
+                instance.instance, home.latitude_deg, home.longitude_deg, home.altitude_m
+            )
+        yield instances
+    finally:
+        for instance in instances:
+            instance.stop()
+        with contextlib.suppress(ProcessLookupError):
+            plant.send_signal(signal.SIGINT)
+        try:
+            plant.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(plant.pid, signal.SIGKILL)
+            plant.wait()

@@ -7,7 +7,6 @@ import asyncio
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,10 +20,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from groundstation import px4_sitl
-from sim_link.mavlink_endpoint import Home
-from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
 from sim_link.physics.plant import quaternion_to_euler
-from sim_link.px4_airframe import parameter_environment
 from tests.integration.test_launcher import loadlift_processes, marked_env
 from tests.integration.vehicle_stack import wait_until
 from vehicle.autopilot import AutopilotLink
@@ -50,54 +46,8 @@ def _marker() -> dict[str, str]:
 @contextmanager
 def px4_flying_the_plant(tmp_path: Path, *, speed: float = 1.0) -> Iterator[px4_sitl.Px4Instance]:
     """sim_link --hil and one real PX4 flying it, its local frame on the arena's."""
-    base = px4_sitl.free_instance_base(1)
-    tmp_path.mkdir(parents=True, exist_ok=True)
-    log = (tmp_path / "sim_link.log").open("w")
-    sim = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sim_link",
-            "--hil",
-            "--hil-port-base",
-            str(px4_sitl.SIMULATOR_PORT_BASE + base),
-            "--offboard-port-base",
-            str(px4_sitl.OFFBOARD_PORT_BASE + base),
-            "--speed",
-            str(speed),
-        ],
-        cwd=ROOT,
-        env=marked_env(),
-        stdout=log,
-        stderr=log,
-        start_new_session=True,
-    )
-    instance: px4_sitl.Px4Instance | None = None
-    try:
-        assert wait_until(
-            lambda: "; ready after " in (tmp_path / "sim_link.log").read_text(), 120.0
-        ), (tmp_path / "sim_link.log").read_text()
-        parameters = {
-            k.removeprefix("PX4_PARAM_"): v
-            for k, v in parameter_environment(hummingbird, REFERENCE_SLUNG_LOAD).items()
-        }
-        instance = px4_sitl.start_instance(
-            PX4_DIR, base, tmp_path / "px4", px4_sitl.MODEL_HIL, parameters, _marker()
-        )
-        px4_sitl.wait_ready([instance], 120.0)
-        home = Home()
-        px4_sitl.set_global_origin(base, home.latitude_deg, home.longitude_deg, home.altitude_m)
-        yield instance
-    finally:
-        if instance is not None:
-            instance.stop()
-        sim.send_signal(signal.SIGINT)
-        try:
-            sim.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(sim.pid, signal.SIGKILL)
-            sim.wait()
-        log.close()
+    with px4_sitl.px4_on_the_plant(PX4_DIR, tmp_path, speed=speed, extra_env=_marker()) as px4:
+        yield px4[0]
 
 
 def _climb_on_px4_clock(

@@ -1,0 +1,272 @@
+"""``loadlift bench autopilots``: sim_link's PX4 stand-in measured against real PX4 firmware
+flying the same plant (``sim_link --hil``).
+
+For each backend: the reference maneuver (2 m north in 4 s with the 0.1 kg, 0.6 m load) flown
+through the whole stack with the cubic and with the closed-loop DP plan (tracking RMS and
+residual swing from ``loadlift sitl --json``), and two offboard step responses flown with
+MAVSDK from a 1.5 m hover: 1 m north, then 90 deg of yaw (rise time, overshoot, settling).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation import px4_sitl
+from groundstation.processes import (
+    REPO_ROOT,
+    free_udp_block,
+    sim_link_port_args,
+    spawn,
+    wait_plant_ready,
+)
+
+BACKENDS = ("sim_link", "px4")
+METHODS = ("cubic", "dp")
+STEP_NORTH_M = 1.0
+STEP_YAW_RAD = math.pi / 2
+STEP_RECORD_S = 8.0
+
+
+def _mission_file(method: str, folder: Path) -> Path:
+    """The shipped reference mission with its trajectory method replaced."""
+    source = REPO_ROOT / "groundstation" / "config" / "missions" / "default.toml"
+    lines = []
+    for line in source.read_text().splitlines():
+        if line.startswith("method ="):
+            line = f'method = "{method}"'
+        elif line.startswith("name ="):
+            line = f'name = "reference-{method}"'
+        elif line.startswith("dp_model") and method != "dp":
+            continue
+        lines.append(line)
+    path = folder / f"reference-{method}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _fly_mission(backend: str, method: str, px4_dir: Path, logs: Path) -> dict[str, Any]:
+    mission = _mission_file(method, logs)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "groundstation",
+            "sitl",
+            "--mission",
+            str(mission),
+            "--autopilot",
+            backend,
+            "--px4-dir",
+            str(px4_dir),
+            "--json",
+            "--logs",
+            str(logs / f"{backend}-{method}"),
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    lines = result.stdout.strip().splitlines()
+    summary = json.loads(lines[-1]) if lines else {}
+    if not summary.get("ok"):
+        raise RuntimeError(
+            f"{backend} {method}: the mission failed: {summary.get('error', result.stderr[-500:])}"
+        )
+    (vehicle,) = summary["vehicles"]
+    return {
+        "tracking_rms_m": vehicle["tracking_rms_m"],
+        "tracking_max_m": vehicle["tracking_max_m"],
+        "residual_swing_deg": vehicle["residual_swing_deg"],
+    }
+
+
+@contextlib.contextmanager
+def _autopilot(backend: str, px4_dir: Path, logs: Path) -> Iterator[str]:
+    """A MAVSDK URL of one autopilot flying the plant with the reference load."""
+    if backend == "px4":
+        with px4_sitl.px4_on_the_plant(px4_dir, logs / "px4-steps") as instances:
+            yield instances[0].offboard_url
+        return
+    base = free_udp_block(4)
+    child = spawn("sim_link-steps", ["-m", "sim_link", *sim_link_port_args(base, 1)], logs)
+    try:
+        wait_plant_ready(child, 120.0)
+        yield f"udpin://0.0.0.0:{base}"
+    finally:
+        child.stop()
+
+
+def _yaw(q: tuple[float, float, float, float]) -> float:
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+async def _fly_steps(url: str) -> dict[str, list[list[float]]]:
+    from vehicle.autopilot import AutopilotLink
+
+    async with AutopilotLink(url) as link:
+        await link.wait_healthy(60.0)
+        await link.arm()
+        await link.takeoff(1.5)
+        deadline = time.monotonic() + 40.0
+        while -link.state.position_ned_m[2] < 1.35:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no take-off to 1.5 m: at {link.state.position_ned_m}")
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(2.0)  # PX4 settles its take-off before the offboard switch
+        hover = tuple(link.state.position_ned_m)
+        yaw0 = _yaw(link.state.quaternion_wxyz)
+        await link.start_offboard(hover, yaw0)
+
+        async def hold(target: tuple[float, ...], yaw: float, seconds: float) -> list[list[float]]:
+            trace = []
+            started = time.monotonic()
+            while (now := time.monotonic() - started) < seconds:
+                await link.send_trajectory_setpoint(target, (0, 0, 0), (0, 0, 0), yaw)
+                state = link.state
+                trace.append(
+                    [
+                        now,
+                        state.position_ned_m[0] - hover[0],
+                        math.remainder(_yaw(state.quaternion_wxyz) - yaw0, 2 * math.pi),
+                    ]
+                )
+                await asyncio.sleep(0.02)
+            return trace
+
+        await hold(hover, yaw0, 3.0)
+        north = (hover[0] + STEP_NORTH_M, hover[1], hover[2])
+        north_trace = await hold(north, yaw0, STEP_RECORD_S)
+        yaw_trace = await hold(north, yaw0 + STEP_YAW_RAD, STEP_RECORD_S)
+        await link.land()
+        return {"north": north_trace, "yaw": yaw_trace}
+
+
+def step_metrics(t: np.ndarray, y: np.ndarray, final: float, band: float) -> dict[str, float]:
+    """Rise time (10 % to 90 %), overshoot (fraction of the step) and the time after which the
+    response stays within ``band`` of ``final`` (inf if it never does)."""
+    start = float(y[0])
+    span = final - start
+    progress = (y - start) / span
+    rise_10 = t[np.argmax(progress >= 0.1)] if np.any(progress >= 0.1) else math.inf
+    rise_90 = t[np.argmax(progress >= 0.9)] if np.any(progress >= 0.9) else math.inf
+    outside = np.nonzero(np.abs(y - final) > band)[0]
+    settled = (
+        0.0
+        if outside.size == 0
+        else float(t[outside[-1]])
+        if outside[-1] + 1 < t.size
+        else math.inf
+    )
+    return {
+        "rise_time_s": round(float(rise_90 - rise_10), 3),
+        "overshoot": round(max(0.0, float(np.max(progress)) - 1.0), 3),
+        "settling_time_s": round(settled, 3),
+    }
+
+
+def _step_results(traces: dict[str, list[list[float]]]) -> dict[str, Any]:
+    north = np.array(traces["north"])
+    yaw = np.array(traces["yaw"])
+    return {
+        "north_step": step_metrics(north[:, 0], north[:, 1], STEP_NORTH_M, 0.05 * STEP_NORTH_M),
+        "yaw_step": step_metrics(yaw[:, 0], yaw[:, 2], STEP_YAW_RAD, math.radians(5.0)),
+    }
+
+
+def bench_autopilots(px4_dir: Path | None, plot: Path | None = None) -> dict[str, Any]:
+    """Both backends, every measurement; raises ``px4_sitl.Px4Error`` without PX4."""
+    directory = px4_sitl.find_px4_dir(px4_dir)
+    logs = Path(tempfile.mkdtemp(prefix="loadlift-bench-autopilots-"))
+    results: dict[str, Any] = {}
+    traces: dict[str, dict[str, list[list[float]]]] = {}
+    for backend in BACKENDS:
+        missions = {m: _fly_mission(backend, m, directory, logs) for m in METHODS}
+        with _autopilot(backend, directory, logs) as url:
+            traces[backend] = asyncio.run(_fly_steps(url))
+        results[backend] = {"missions": missions, **_step_results(traces[backend])}
+        results[backend]["dp_residual_vs_cubic"] = round(
+            missions["dp"]["residual_swing_deg"] / missions["cubic"]["residual_swing_deg"], 3
+        )
+    ratios = {
+        method: round(
+            results["sim_link"]["missions"][method]["tracking_rms_m"]
+            / results["px4"]["missions"][method]["tracking_rms_m"],
+            3,
+        )
+        for method in METHODS
+    }
+    out = {
+        "benchmark": "autopilots",
+        "logs": str(logs),
+        **results,
+        "standin_tracking_rms_vs_px4": ratios,
+        "standin_within_25_percent": all(abs(r - 1.0) <= 0.25 for r in ratios.values()),
+    }
+    if plot is not None:
+        _plot(traces, results, plot)
+        out["plot"] = str(plot)
+    return out
+
+
+def _plot(
+    traces: dict[str, dict[str, list[list[float]]]], results: dict[str, Any], path: Path
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    labels = {"sim_link": "sim_link stand-in", "px4": "real PX4 (HIL)"}
+    for backend, trace in traces.items():
+        north = np.array(trace["north"])
+        yaw = np.array(trace["yaw"])
+        axes[0, 0].plot(north[:, 0], north[:, 1], label=labels[backend])
+        axes[0, 1].plot(yaw[:, 0], np.degrees(yaw[:, 2]), label=labels[backend])
+    axes[0, 0].axhline(STEP_NORTH_M, color="grey", lw=0.8, ls="--")
+    axes[0, 0].set(title="1 m north step (offboard position)", xlabel="s", ylabel="north, m")
+    axes[0, 1].axhline(90.0, color="grey", lw=0.8, ls="--")
+    axes[0, 1].set(title="90 deg yaw step", xlabel="s", ylabel="yaw, deg")
+    width = 0.35
+    x = np.arange(len(METHODS))
+    for k, backend in enumerate(BACKENDS):
+        missions = results[backend]["missions"]
+        axes[1, 0].bar(
+            x + (k - 0.5) * width,
+            [missions[m]["tracking_rms_m"] for m in METHODS],
+            width,
+            label=labels[backend],
+        )
+        axes[1, 1].bar(
+            x + (k - 0.5) * width,
+            [missions[m]["residual_swing_deg"] for m in METHODS],
+            width,
+            label=labels[backend],
+        )
+    for axis, title, unit in (
+        (axes[1, 0], "reference maneuver: tracking RMS", "m"),
+        (axes[1, 1], "reference maneuver: residual swing", "deg"),
+    ):
+        axis.set_xticks(x, METHODS)
+        axis.set(title=title, ylabel=unit)
+    for axis in axes.flat:
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    figure.suptitle("sim_link's PX4 stand-in and real PX4 on the same plant")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
