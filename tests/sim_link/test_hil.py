@@ -70,7 +70,7 @@ def test_bad_settings_name_the_field() -> None:
         SensorNoise(gyro_rad_s=-1.0)
     with pytest.raises(ValueError, match="sensor noise scale"):
         SensorNoise().scaled(math.nan)
-    with pytest.raises(ValueError, match="vehicles must be 1..10"):
+    with pytest.raises(ValueError, match=r"vehicles must be 1\.\.10"):
         HilConfig(vehicles=11)
     with pytest.raises(ValueError, match="hil_port_base"):
         HilConfig(hil_port_base=0)
@@ -190,7 +190,7 @@ def test_motor_outputs_lift_the_plant_and_the_load_goes_to_the_vehicle_port() ->
 
 
 def test_a_vehicle_without_load_sends_no_load_message() -> None:
-    with _world(load=LoadKind.NONE) as (_world_, client, vehicle):
+    with _world(load=LoadKind.NONE) as (_, client, vehicle):
         _read(client, mavlink.MAVLink(None), 0.5)
         vehicle.settimeout(0.3)
         with pytest.raises(TimeoutError):
