@@ -100,6 +100,8 @@ def instance_ports(instance: int) -> list[tuple[str, int, int]]:
 
 def free_instance_base(count: int) -> int:
     """The first i such that PX4 instances i..i+count-1 find all their ports free."""
+    if not 1 <= count <= MAX_INSTANCES:
+        raise Px4Error(f"1..{MAX_INSTANCES} PX4 instances run side by side, not {count}")
     busy: list[str] = []
     for base in range(0, MAX_INSTANCES - count + 1):
         taken = [

@@ -1,0 +1,94 @@
+"""Finding and laying out real PX4 for ``loadlift sitl --autopilot px4``: what is refused
+before anything starts, and the instance slots. (Real PX4 flies in
+tests/integration/test_px4_hil.py.)"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from groundstation import px4_sitl
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _sitl(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    environment = {k: v for k, v in os.environ.items() if k != px4_sitl.PX4_DIR_ENV}
+    return subprocess.run(
+        [sys.executable, "-m", "groundstation", "sitl", *args],
+        cwd=ROOT,
+        env={**environment, **(env or {})},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def test_no_px4_build_given_says_where_to_point() -> None:
+    result = _sitl("--autopilot", "px4")
+    assert result.returncode == 2
+    assert "--px4-dir" in result.stderr and "LOADLIFT_PX4_DIR" in result.stderr
+    assert "bin/px4" in result.stderr
+
+
+def test_a_folder_that_is_not_a_px4_build_is_refused(tmp_path: Path) -> None:
+    result = _sitl("--autopilot", "px4-sih", "--px4-dir", str(tmp_path))
+    assert result.returncode == 2
+    assert "is not a PX4 SITL build" in result.stderr and "bin/px4" in result.stderr
+    from_env = _sitl("--autopilot", "px4", env={px4_sitl.PX4_DIR_ENV: str(tmp_path)})
+    assert from_env.returncode == 2 and "$LOADLIFT_PX4_DIR" in from_env.stderr
+
+
+def _fake_build(folder: Path) -> Path:
+    (folder / "bin").mkdir()
+    (folder / "etc" / "init.d-posix").mkdir(parents=True)
+    (folder / "etc" / "init.d-posix" / "rcS").write_text("")
+    px4 = folder / "bin" / "px4"
+    px4.write_text("#!/bin/sh\nexit 1\n")
+    px4.chmod(0o755)
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("args", "reason"),
+    [
+        (["--fault", "motor:vehicle=1,index=0@t=5"], "--fault"),
+        (["--mavlink-signing"], "--mavlink-signing"),
+        (["--mission", "consensus-payload", "--vehicles", "4"], "shared payload"),
+    ],
+)
+def test_what_only_sim_link_simulates_is_refused_with_px4(
+    tmp_path: Path, args: list[str], reason: str
+) -> None:
+    build = _fake_build(tmp_path)
+    result = _sitl("--autopilot", "px4", "--px4-dir", str(build), *args)
+    assert result.returncode == 2, result.stderr
+    assert reason in result.stderr and "sim_link" in result.stderr
+
+
+def test_find_px4_dir_accepts_a_build_layout(tmp_path: Path) -> None:
+    build = _fake_build(tmp_path)
+    assert px4_sitl.find_px4_dir(build) == build.resolve()
+    (build / "bin" / "px4").chmod(0o644)
+    with pytest.raises(px4_sitl.Px4Error, match="not executable"):
+        px4_sitl.find_px4_dir(build)
+
+
+def test_instance_slots_skip_busy_ports() -> None:
+    base = px4_sitl.free_instance_base(2)
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        holder.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + base))
+        moved = px4_sitl.free_instance_base(2)
+        assert moved > base
+        ports = [port for i in range(moved, moved + 2) for _, _, port in px4_sitl.instance_ports(i)]
+        assert px4_sitl.OFFBOARD_PORT_BASE + base not in ports
+    finally:
+        holder.close()
+    with pytest.raises(px4_sitl.Px4Error, match="not 11"):
+        px4_sitl.free_instance_base(11)
