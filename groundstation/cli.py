@@ -168,6 +168,7 @@ def _sitl(args: argparse.Namespace) -> int:
             faults=tuple(args.fault),
             autopilot=args.autopilot,
             px4_dir=args.px4_dir,
+            sensor_noise=args.sensor_noise,
         )
     )
 
@@ -395,6 +396,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="PX4 SITL build with bin/px4 and etc/ (a PX4 checkout's build/px4_sitl_default) "
         "for --autopilot px4 / px4-sih (default: $LOADLIFT_PX4_DIR)",
+    )
+    sitl.add_argument(
+        "--sensor-noise",
+        type=float,
+        default=1.0,
+        metavar="SCALE",
+        help="with --autopilot px4: scale of the plant's sensor noise model (0: ideal sensors; "
+        "docs/px4-hil.md)",
     )
     sitl.add_argument(
         "--mavlink-signing",

@@ -47,6 +47,7 @@ class SitlConfig:
     faults: tuple[str, ...] = ()  # fault SPECs (sim_link.faults grammar), @t= after first arm
     autopilot: str = "sim_link"  # sim_link | px4 (real PX4 flying the plant, HIL) | px4-sih
     px4_dir: Path | None = None  # PX4 SITL build (bin/px4, etc/); else $LOADLIFT_PX4_DIR
+    sensor_noise: float = 1.0  # scale of the HIL plant's sensor noise model (--autopilot px4)
 
 
 AUTOPILOTS = ("sim_link", "px4", "px4-sih")
@@ -185,6 +186,12 @@ def run_sitl(config: SitlConfig) -> int:
             file=sys.stderr,
         )
         return 2
+    if config.sensor_noise != 1.0 and config.autopilot != "px4":
+        print(
+            "loadlift sitl: error: --sensor-noise is the HIL plant's: use it with --autopilot px4",
+            file=sys.stderr,
+        )
+        return 2
     if config.autopilot != "sim_link":
         refusal = _px4_refusal(config, mission)
         if refusal:
@@ -250,6 +257,8 @@ def run_sitl(config: SitlConfig) -> int:
                 str(px4_sitl.SIMULATOR_PORT_BASE + px4_base),
                 "--offboard-port-base",
                 str(px4_sitl.OFFBOARD_PORT_BASE + px4_base),
+                "--sensor-noise",
+                str(config.sensor_noise),
             ]
             if config.autopilot == "px4"
             else sim_link_port_args(base, vehicles)
