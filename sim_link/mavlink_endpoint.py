@@ -422,11 +422,11 @@ class VehicleEndpoint:
             if message.tc1 == 0:
                 self._send(
                     link,
-                    # PX4 answers with its clock in tc1 and the request's ts1; this dialect has
+                    # PX4 answers with its clock in tc1 (ns since boot; in lockstep SITL the
+                    # simulator's, like time_boot_ms) and the request's ts1; this dialect has
                     # no target extension fields, so the answer goes to the link (as PX4 does).
-                    mavlink.MAVLink_timesync_message(
-                        tc1=int(self._wall_clock() * 1e9), ts1=message.ts1
-                    ),
+                    # Never 0: that would read as a request.
+                    mavlink.MAVLink_timesync_message(tc1=max(1, int(t_s * 1e9)), ts1=message.ts1),
                 )
         elif kind == "PING":
             if message.target_system == 0:

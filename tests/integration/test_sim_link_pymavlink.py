@@ -433,14 +433,18 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
 @pytest.mark.timeout(60)
 def test_timesync_requests_are_answered_like_px4(sim, gcs, mav) -> None:
     """PX4 answers TIMESYNC (tc1 = 0) with its clock in tc1 and the request's ts1; the vehicle
-    times these round trips to fly ahead of the link latency. An answer is not answered."""
+    times these round trips to fly ahead of the link latency, and follows the autopilot's clock
+    with them. An answer is not answered."""
     mavlink = mav.dialect
     for ts1 in (123_456_789, 987_654_321):
         t = gcs.now()
         gcs.send(mavlink.MAVLink_timesync_message(0, ts1))
         reply = gcs.wait_msg("TIMESYNC", lambda m, ts1=ts1: m.ts1 == ts1, since=t, timeout_s=2.0)
         assert reply.tc1 > 0 and reply.get_srcSystem() == 1
-        assert abs(reply.tc1 / 1e9 - time.time()) < 5.0  # its clock, in ns
+        # Its clock in ns since boot, as PX4's (hrt, the simulator's in lockstep): the clock
+        # of time_boot_ms. The GCS link streams ATTITUDE at 20 Hz: one within 0.1 s of it.
+        attitude = gcs.wait_msg("ATTITUDE", since=t, timeout_s=2.0)
+        assert abs(reply.tc1 / 1e9 - attitude.time_boot_ms / 1e3) < 0.1
     t = gcs.now()
     gcs.send(mavlink.MAVLink_timesync_message(5, 42))
     time.sleep(0.5)
