@@ -291,7 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--speed",
         type=float,
         default=1.0,
-        help="plant speed factor (vehicles and ground station run on wall time)",
+        help="plant speed factor (simulated s per wall s); the vehicles fly their "
+        "trajectories on the plant's clock",
     )
     sitl.add_argument("--json", action="store_true", help="last stdout line is a JSON summary")
     sitl.add_argument(

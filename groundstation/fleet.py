@@ -47,6 +47,13 @@ class Fleet:
                 f"connecting to the autopilot) after {timeout_s:.0f} s"
             )
 
+    def wait_telemetry(self, timeout_s: float) -> None:
+        """Wait for a telemetry sample of every vehicle (its status can come first; with a
+        slow autopilot clock its samples come later)."""
+        missing = self._wait(lambda i: self.link.latest(i) is not None, timeout_s)
+        if missing:
+            raise FleetError(f"vehicle(s) {missing}: no telemetry within {timeout_s:.0f} s")
+
     def wait_mode(
         self,
         modes: Iterable[VehicleMode],

@@ -129,11 +129,14 @@ def run_sitl(config: SitlConfig) -> int:
             file=sys.stderr,
         )
         return 2
-    if config.speed != 1.0:
+    if config.speed != 1.0 and mission.consensus is not None:
+        # The vehicles fly on the plant's clock (their autopilot's, via TIMESYNC) and the
+        # default runner converts its waits with the rate they report; the consensus runner
+        # does not yet.
         print(
-            "loadlift sitl: note: --speed scales the plant only; the vehicle and ground "
-            "processes run on wall time, so trajectories are flown faster or slower relative "
-            "to the plant",
+            "loadlift sitl: note: with --speed the vehicles fly on the plant's clock, but the "
+            "ground station's consensus runner (its virtual leader, waits and sync metrics) "
+            "still runs on wall time",
             file=sys.stderr,
         )
     try:

@@ -5,6 +5,13 @@ Phases: wait for the vehicles, arm and take off, plan and upload each vehicle's 
 start them together, fly and hold, land. The summary per vehicle: residual swing (largest
 load angle in the 5 s after the move ends), tracking RMS (position vs the vehicle's own
 reference during the move), duration, failsafe events and rejected inputs.
+
+Clocks: the start is one Unix time for every vehicle; from there each vehicle flies its
+trajectory on its autopilot's clock (in SITL/HIL lockstep the simulator's, which may run slower
+or faster than wall time; on hardware wall time). The runner waits on the wall clock, so the
+move, the hold, the load settling and the summary's windows, all plant seconds, are converted
+with the slowest autopilot clock rate the vehicles report (``Status.autopilot_clock_rate``,
+1.0 while unreported). ``duration_s`` and the start lead stay wall seconds.
 """
 
 from __future__ import annotations
@@ -174,16 +181,31 @@ SETTLE_TIMEOUT_S = 15.0
 START_SWING_WINDOW_S = 1.0  # the summary's start_swing_deg: the swing the move started with
 
 
+def clock_rate(link: FleetLink, ids: list[int]) -> float:
+    """The slowest autopilot clock among ``ids`` (autopilot seconds per wall second), as the
+    vehicles report it; 1.0 when none reports one."""
+    rates = []
+    for i in ids:
+        status = link.status(i)
+        if status is not None and math.isfinite(status.autopilot_clock_rate):
+            rates.append(status.autopilot_clock_rate)
+    return min(rates, default=1.0)
+
+
 def wait_loads_settled(
     link: FleetLink,
     ids: list[int],
     swing_deg: float = SETTLED_SWING_DEG,
     for_s: float = SETTLED_FOR_S,
     timeout_s: float = SETTLE_TIMEOUT_S,
+    clock_rate: float = 1.0,
 ) -> list[int]:
     """Wait until every vehicle's load has hung within ``swing_deg`` for ``for_s`` (a move that
     starts with the take-off's swing still in the load carries it into the residual); returns
-    the vehicles still swinging at ``timeout_s`` (vehicles without a load count as settled)."""
+    the vehicles still swinging at ``timeout_s`` (vehicles without a load count as settled).
+    Both are plant seconds: wall seconds divided by ``clock_rate``."""
+    for_s /= clock_rate
+    timeout_s /= clock_rate
     still_since = {i: math.inf for i in ids}
     deadline = time.monotonic() + timeout_s
     while True:
@@ -210,21 +232,25 @@ def summarize(
     move_end_unix_s: float,
     first_unix_s: float,
     landed_unix_s: float,
+    clock_rate: float = 1.0,
 ) -> dict[str, Any]:
-    """Residual swing in the 5 s after ``move_end_unix_s``, tracking during the move."""
+    """Residual swing in the 5 s (plant seconds: wall / ``clock_rate``) after
+    ``move_end_unix_s``, tracking during the move."""
     history = link.history(vehicle_id)
     samples = [r.telemetry for r in history]
     move_end = move_end_unix_s
+    residual_window_s = RESIDUAL_WINDOW_S / clock_rate
+    start_window_s = START_SWING_WINDOW_S / clock_rate
     window = [
         t
         for t in samples
-        if move_end <= t.sample_unix_s <= move_end + RESIDUAL_WINDOW_S and t.load_valid
+        if move_end <= t.sample_unix_s <= move_end + residual_window_s and t.load_valid
     ]
     swing = max((max(abs(a) for a in t.load_angles_rad) for t in window), default=math.nan)
     before_start = [
         t
         for t in samples
-        if start_unix_s - START_SWING_WINDOW_S <= t.sample_unix_s <= start_unix_s and t.load_valid
+        if start_unix_s - start_window_s <= t.sample_unix_s <= start_unix_s and t.load_valid
     ]
     start_swing = max(
         (max(abs(a) for a in t.load_angles_rad) for t in before_start), default=math.nan
@@ -252,6 +278,8 @@ def summarize(
         # The autopilot link's one-way latency the vehicle measured (TIMESYNC) and flies ahead by.
         "link_latency_ms": counters.get("link_latency_ms"),
         "lookahead_ms": counters.get("lookahead_ms"),
+        # Autopilot seconds per wall second: the clock the vehicle flew the trajectory on.
+        "autopilot_clock_rate": rounded(status.autopilot_clock_rate, 3) if status else None,
         "telemetry_samples": len(samples),
     }
 
@@ -284,11 +312,13 @@ def run_mission(
     first = time.time()
     start = math.nan
     move_end = math.nan
+    rate = 1.0
     summary: dict[str, Any] = {"ok": False, "mission": mission.name}
     try:
         progress.phase = "waiting for vehicles"
         fleet.wait_present(discovery_timeout_s)
         fleet.wait_mode([VehicleMode.IDLE], 30.0, "every vehicle ready on the ground (IDLE)")
+        fleet.wait_telemetry(10.0)
         first = time.time()
         # Plan on the ground: planning can take seconds (Nelder-Mead, a cold numba cache) and
         # must not delay the heartbeat while the vehicles hover. Each plan starts at the
@@ -307,7 +337,7 @@ def run_mission(
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
         progress.phase = "waiting for the loads to settle"
-        unsettled = wait_loads_settled(link, ids)
+        unsettled = wait_loads_settled(link, ids, clock_rate=clock_rate(link, ids))
         progress.phase = "uploading"
         for i in ids:
             record = link.latest(i)
@@ -325,9 +355,12 @@ def run_mission(
         start_margin_s = start - time.time()  # < 0: the vehicles joined the trajectory late
         progress.phase = "flying the trajectory"
         duration = max(t.duration_s for t in trajectories.values())
-        move_end = start + duration
-        deadline = move_end + mission.trajectory.hold_s
-        while time.time() < deadline:
+        while True:
+            # Plant seconds to wall seconds at the rate reported now (it can drift in lockstep).
+            rate = clock_rate(link, ids)
+            move_end = start + duration / rate
+            if time.time() >= move_end + mission.trajectory.hold_s / rate:
+                break
             for i in ids:
                 if fleet.mode(i) not in (VehicleMode.TRACKING, VehicleMode.HOVER):
                     raise FleetError(f"vehicle {i} left the trajectory: {fleet._reason(i)}")
@@ -340,7 +373,7 @@ def run_mission(
         summary = {
             "ok": True,
             "mission": mission.name,
-            "vehicles": [summarize(link, i, start, move_end, first, landed) for i in ids],
+            "vehicles": [summarize(link, i, start, move_end, first, landed, rate) for i in ids],
             "start_margin_s": round(start_margin_s, 3),
         }
         warnings = []
@@ -365,7 +398,9 @@ def run_mission(
             summary["land_error"] = str(land_error)
         landed = time.time()
         if math.isfinite(start):
-            summary["vehicles"] = [summarize(link, i, start, move_end, first, landed) for i in ids]
+            summary["vehicles"] = [
+                summarize(link, i, start, move_end, first, landed, rate) for i in ids
+            ]
     except BaseException:
         # Interrupted or an unexpected error: never leave the vehicles in the air on purpose.
         with contextlib.suppress(Exception):

@@ -45,6 +45,7 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync, TelemetryError
 
+from vehicle.autopilot_clock import WALL_MAPPING, AutopilotClock, ClockMapping
 from vehicle.link_latency import PROBE_PERIOD_S, LinkLatency
 from vehicle.mavlink_signing import SigningRelay
 
@@ -170,6 +171,10 @@ class AutopilotState:
     link_latency_s: float = math.nan
     """One-way latency of the autopilot link, s: half the median TIMESYNC round trip (NaN
     while no recent answer)."""
+    autopilot_clock: ClockMapping = WALL_MAPPING
+    """``time.monotonic()`` -> the autopilot's clock (time since boot, s), estimated from the
+    TIMESYNC answers (``vehicle.autopilot_clock``); the local clock itself (epoch 0) until the
+    first answer. Replaced whole, never mutated: read it once per use."""
 
 
 class AutopilotError(RuntimeError):
@@ -246,6 +251,7 @@ class AutopilotLink:
         self._offboard_confirmed = False
         self._closing = False
         self.latency = LinkLatency()
+        self.clock = AutopilotClock()
         self._latency_lock = threading.Lock()
 
     # --- lifecycle -----------------------------------------------------------------------------
@@ -866,6 +872,10 @@ class AutopilotLink:
         with self._latency_lock:
             if self.latency.reply(ts1, now_ns):
                 self.state.link_latency_s = self.latency.one_way_s(now_ns)
+                # The autopilot read its clock (tc1, ns since boot; in lockstep SITL the
+                # simulator's) somewhere in the round trip: at its middle, give or take half.
+                self.clock.observe(tc1 / 1e9, (ts1 + now_ns) / 2e9, (now_ns - ts1) / 2e9)
+                self.state.autopilot_clock = self.clock.mapping
 
     def _on_load_message(self, message: Any) -> None:
         if message.component_id != LOAD_COMPONENT_ID or message.system_id != self._system_id:

@@ -273,11 +273,16 @@ class ConsensusFollower:
         return out
 
     def term(
-        self, position_ned_m: np.ndarray, velocity_ned_m_s: np.ndarray, own_sample_unix_s: float
+        self,
+        position_ned_m: np.ndarray,
+        velocity_ned_m_s: np.ndarray,
+        own_sample_unix_s: float,
+        clock_rate: float = 1.0,
     ) -> np.ndarray:
         """kappa_i. Each neighbour's position is carried forward by its velocity to the
         follower's own sample time: at 1 m/s, 30 ms of telemetry delay would otherwise read
-        as 3 cm of formation error."""
+        as 3 cm of formation error. The lag is in Unix (wall) seconds; ``clock_rate`` is the
+        plant's (the autopilot's) seconds per wall second, which the velocities are in."""
         neighbours = []
         limit = self.plan.stale_after_s
         for vehicle_id, weight, offset in self.edges:
@@ -285,7 +290,7 @@ class ConsensusFollower:
             if sample is None:
                 raise ValueError(f"no telemetry from neighbour {vehicle_id}")
             lag = own_sample_unix_s - sample.sample_unix_s
-            lag = min(max(lag, -limit), limit) if math.isfinite(lag) else 0.0
+            lag = min(max(lag, -limit), limit) * clock_rate if math.isfinite(lag) else 0.0
             neighbours.append(
                 NeighbourState(
                     sample.position_ned_m + sample.velocity_ned_m_s * lag,
@@ -297,11 +302,19 @@ class ConsensusFollower:
         return consensus_term(position_ned_m, velocity_ned_m_s, self.offset, neighbours, self.gains)
 
     def stop_decision(
-        self, now_monotonic_s: float, now_unix_s: float, position_ned_m: np.ndarray
+        self,
+        now_monotonic_s: float,
+        now_unix_s: float,
+        position_ned_m: np.ndarray,
+        trajectory_t_s: float | None = None,
     ) -> StopDecision | None:
         """None while the follower may keep tracking. A stale neighbour: hold where it is. A
         neighbour that stopped tracking (it holds, lost its own neighbour, landed): hold in its
-        formation slot relative to that neighbour, so the subtree stays with it."""
+        formation slot relative to that neighbour, so the subtree stays with it. Neighbours
+        are watched from ``NOT_TRACKING_GRACE_S`` (wall) after the start until
+        ``END_MARGIN_S`` before the trajectory's end, in ``trajectory_t_s`` (the time into the
+        trajectory the follower flies, on its autopilot's clock; default: Unix seconds since
+        the start)."""
         here = np.array(position_ned_m, dtype=float)
         stale = self.missing(now_monotonic_s)
         if stale:
@@ -317,8 +330,10 @@ class ConsensusFollower:
             return StopDecision(
                 f"neighbour telemetry stale: {', '.join(ages)}; holding", here, True
             )
-        end = self.plan.start_unix_s + self.trajectory.duration_s - END_MARGIN_S
-        if not self.watch_from_unix_s <= now_unix_s <= end:
+        if trajectory_t_s is None:
+            trajectory_t_s = now_unix_s - self.plan.start_unix_s
+        end = self.trajectory.duration_s - END_MARGIN_S
+        if not (now_unix_s >= self.watch_from_unix_s and trajectory_t_s <= end):
             return None
         for vehicle_id, _, offset in self.edges:
             sample = self.table.latest(vehicle_id)

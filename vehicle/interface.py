@@ -437,6 +437,11 @@ class Status:
     autopilot_url: str = ""
     consensus: str = ""  # a follower's consensus state ("following 1", "holding: ...")
     offsets: str = ""  # the offset stream's state and its last rejected offset, if any
+    # Autopilot seconds per wall second, as the vehicle measures it (TIMESYNC); the vehicle
+    # flies its trajectories on the autopilot's clock. ~1.0 on hardware; below 1 in SITL/HIL
+    # lockstep slower than real time (sim_link --speed, PX4_SIM_SPEED_FACTOR, a busy host).
+    # NaN (absent on the wire) while unmeasured.
+    autopilot_clock_rate: float = math.nan
 
     def encode(self) -> bytes:
         body = {
@@ -453,6 +458,8 @@ class Status:
             "consensus": self.consensus[:_STATUS_MAX_TEXT],
             "offsets": self.offsets[:_STATUS_MAX_TEXT],
         }
+        if math.isfinite(self.autopilot_clock_rate):
+            body["autopilot_clock_rate"] = self.autopilot_clock_rate
         return _frame(MessageType.STATUS, json.dumps(body).encode())
 
     @classmethod
@@ -482,6 +489,14 @@ class Status:
         connected = body["autopilot_connected"]
         if not isinstance(connected, bool):
             raise MessageError("status.autopilot_connected", "must be true or false")
+        rate = math.nan
+        if "autopilot_clock_rate" in body:
+            rate = _finite(
+                "status.autopilot_clock_rate",
+                body["autopilot_clock_rate"],
+                MIN_CLOCK_RATE,
+                MAX_CLOCK_RATE,
+            )
         return cls(
             vehicle_id=vehicle_id,
             mode=VehicleMode[mode],
@@ -496,9 +511,12 @@ class Status:
             autopilot_url=_text("status.autopilot_url", body.get("autopilot_url", "")),
             consensus=_text("status.consensus", body.get("consensus", "")),
             offsets=_text("status.offsets", body.get("offsets", "")),
+            autopilot_clock_rate=float(rate),
         )
 
 
+MIN_CLOCK_RATE = 0.01
+MAX_CLOCK_RATE = 100.0
 _STATUS_REQUIRED = (
     "vehicle_id",
     "mode",

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vehicle.autopilot import LOAD_FRESH_S, AutopilotError, AutopilotLink
+from vehicle.autopilot_clock import TrajectoryClock
 from vehicle.consensus import ConsensusFollower
 from vehicle.interface import (
     Command,
@@ -110,8 +111,17 @@ class VehicleConfig:
 
 @dataclass
 class ActiveTrajectory:
+    """A trajectory in flight. ``start_unix_s`` is the ground station's start (shared by every
+    vehicle, Unix time); ``clock`` gives the time into the trajectory: wall seconds to the
+    start, then the autopilot's seconds since that instant (``vehicle.autopilot_clock``)."""
+
     trajectory: Trajectory
     start_unix_s: float
+    clock: TrajectoryClock = field(init=False)
+
+    def __post_init__(self) -> None:
+        # This machine's monotonic time of the start (monotonic: an NTP step does not move it).
+        self.clock = TrajectoryClock(self.start_unix_s - time.time() + time.monotonic())
 
 
 class VehicleNode:
@@ -396,7 +406,7 @@ class VehicleNode:
         self._supervise_consensus(now)
         self._supervise_offsets(now)
         if self.mode == VehicleMode.TRACKING and self.active is not None:
-            t = time.time() - self.active.start_unix_s
+            t = self.trajectory_time_s(self.active)
             if t > self.active.trajectory.duration_s:
                 end = self.active.trajectory.sample(self.active.trajectory.duration_s)
                 self.hold_point = np.array(end.position_ned_m)
@@ -453,9 +463,15 @@ class VehicleNode:
             return 0.0
         return min(max(latency, 0.0), self.config.max_latency_lookahead_s)
 
+    def trajectory_time_s(self, active: ActiveTrajectory) -> float:
+        """Time into ``active`` now, s, on the autopilot's clock once it has started."""
+        return active.clock.t_s(self.autopilot.state.autopilot_clock, time.monotonic())
+
     def current_setpoint(self) -> Setpoint | None:
         if self.mode == VehicleMode.TRACKING and self.active is not None:
-            t = time.time() - self.active.start_unix_s + self.lookahead_s()
+            # The look-ahead is wall time on the link; the trajectory moves on by rate x it.
+            rate = self.autopilot.state.autopilot_clock.rate
+            t = self.trajectory_time_s(self.active) + self.lookahead_s() * rate
             sample = self.active.trajectory.sample(t)
             yaw = sample.yaw_rad if self.active.trajectory.has_yaw else self.hold_yaw
             acceleration = sample.acceleration_ned_m_s2
@@ -716,12 +732,21 @@ class VehicleNode:
             failsafe=self.failsafe,
             active_trajectory=active,
             loaded_trajectories=tuple(self.trajectories),
-            counters=dict(self.counters) | self._latency_counters(),
+            counters=dict(self.counters)
+            | self._latency_counters()
+            | {"autopilot_clock_resets": self.autopilot.clock.resets},
             autopilot_connected=self.autopilot.state.connected,
             autopilot_url=self.config.autopilot_url,
             consensus=self.consensus_state,
             offsets=self.offsets_state,
+            autopilot_clock_rate=self._clock_rate(),
         )
+
+    def _clock_rate(self) -> float:
+        """The autopilot's clock rate, rounded (status goes out on change: noise in the 5th
+        digit must not make it change), NaN while unmeasured."""
+        mapping = self.autopilot.state.autopilot_clock
+        return round(mapping.rate, 4) if mapping.rate_measured else math.nan
 
     def _latency_counters(self) -> dict[str, int]:
         """The autopilot link's one-way latency and the look-ahead flown, in ms (absent while
@@ -807,6 +832,7 @@ class VehicleNode:
                 np.array(state.position_ned_m),
                 np.array(state.velocity_ned_m_s),
                 _finite_or(state.position_sample_unix_s, time.time()),
+                state.autopilot_clock.rate,
             )
         except ValueError:
             # No neighbour data or a non-finite own state: fly the trajectory alone this tick;
@@ -833,7 +859,10 @@ class VehicleNode:
             self.counters["consensus_rejected_telemetry"] = follower.table.rejected
             self._status_dirty = True
         decision = follower.stop_decision(
-            now, time.time(), np.array(self.autopilot.state.position_ned_m)
+            now,
+            time.time(),
+            np.array(self.autopilot.state.position_ned_m),
+            self.trajectory_time_s(self.active),
         )
         if decision is None:
             return

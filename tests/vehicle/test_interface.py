@@ -265,6 +265,20 @@ def test_status_optional_fields_default() -> None:
     assert decoded.counters == {} and decoded.autopilot_url == ""
 
 
+def test_status_autopilot_clock_rate_is_optional_and_checked() -> None:
+    """The rate the vehicle flies its trajectories at (autopilot s per wall s): absent on the
+    wire while unmeasured (NaN), else a number in [0.01, 100]."""
+    measured = make_status(autopilot_clock_rate=0.4987)
+    assert Status.decode(measured.encode()).autopilot_clock_rate == 0.4987
+    body = json.loads(make_status().encode()[4:])
+    assert "autopilot_clock_rate" not in body
+    assert math.isnan(Status.decode(json_frame(MessageType.STATUS, body)).autopilot_clock_rate)
+    for bad in (0.0, -1.0, 1000.0, "1.0", True, None):
+        body["autopilot_clock_rate"] = bad
+        with pytest.raises(MessageError, match=r"status\.autopilot_clock_rate"):
+            Status.decode(json_frame(MessageType.STATUS, body))
+
+
 def test_heartbeat_round_trip() -> None:
     heartbeat = Heartbeat(sent_unix_s=1.7e9 + 0.125, sequence=2**64 - 1)
     payload = heartbeat.encode()
