@@ -1146,6 +1146,14 @@ class Command:
     ``trajectory_id`` and ``start_unix_s`` (START_TRAJECTORY: when t = 0 of the trajectory is,
     in Unix time, so several vehicles start together), ``consensus`` (START_CONSENSUS),
     ``offsets`` (START_OFFSETS).
+
+    Trajectory time: a trajectory's ``t_s`` are seconds of the autopilot's clock (the plant's:
+    in SITL/HIL lockstep the simulator's, which can run slower or faster than wall time; on
+    hardware wall time). The vehicle waits for ``start_unix_s`` on its Unix clock, and from that
+    instant advances the trajectory by the autopilot's elapsed time (measured with TIMESYNC;
+    ``Status.autopilot_clock_rate``). So vehicles started together start at one instant and,
+    on one simulator, stay together; ``start_unix_s`` and every other ``*_unix_s`` keep their
+    meaning of Unix (wall) time.
     """
 
     kind: CommandKind
