@@ -743,8 +743,8 @@ class VehicleNode:
         )
 
     def _clock_rate(self) -> float:
-        """The autopilot's clock rate, rounded (status goes out on change: noise in the 5th
-        digit must not make it change), NaN while unmeasured."""
+        """The autopilot's clock rate (autopilot s per wall s) to 4 digits (beyond is fit
+        noise), NaN while unmeasured."""
         mapping = self.autopilot.state.autopilot_clock
         return round(mapping.rate, 4) if mapping.rate_measured else math.nan
 
