@@ -437,6 +437,11 @@ class Status:
     autopilot_url: str = ""
     consensus: str = ""  # a follower's consensus state ("following 1", "holding: ...")
     offsets: str = ""  # the offset stream's state and its last rejected offset, if any
+    # Autopilot seconds per wall second, as the vehicle measures it (TIMESYNC); the vehicle
+    # flies its trajectories on the autopilot's clock. ~1.0 on hardware; below 1 in SITL/HIL
+    # lockstep slower than real time (sim_link --speed, PX4_SIM_SPEED_FACTOR, a busy host).
+    # NaN (absent on the wire) while unmeasured.
+    autopilot_clock_rate: float = math.nan
 
     def encode(self) -> bytes:
         body = {
@@ -453,6 +458,8 @@ class Status:
             "consensus": self.consensus[:_STATUS_MAX_TEXT],
             "offsets": self.offsets[:_STATUS_MAX_TEXT],
         }
+        if math.isfinite(self.autopilot_clock_rate):
+            body["autopilot_clock_rate"] = self.autopilot_clock_rate
         return _frame(MessageType.STATUS, json.dumps(body).encode())
 
     @classmethod
@@ -482,6 +489,14 @@ class Status:
         connected = body["autopilot_connected"]
         if not isinstance(connected, bool):
             raise MessageError("status.autopilot_connected", "must be true or false")
+        rate = math.nan
+        if "autopilot_clock_rate" in body:
+            rate = _finite(
+                "status.autopilot_clock_rate",
+                body["autopilot_clock_rate"],
+                MIN_CLOCK_RATE,
+                MAX_CLOCK_RATE,
+            )
         return cls(
             vehicle_id=vehicle_id,
             mode=VehicleMode[mode],
@@ -496,9 +511,12 @@ class Status:
             autopilot_url=_text("status.autopilot_url", body.get("autopilot_url", "")),
             consensus=_text("status.consensus", body.get("consensus", "")),
             offsets=_text("status.offsets", body.get("offsets", "")),
+            autopilot_clock_rate=float(rate),
         )
 
 
+MIN_CLOCK_RATE = 0.01
+MAX_CLOCK_RATE = 100.0
 _STATUS_REQUIRED = (
     "vehicle_id",
     "mode",
@@ -1128,6 +1146,14 @@ class Command:
     ``trajectory_id`` and ``start_unix_s`` (START_TRAJECTORY: when t = 0 of the trajectory is,
     in Unix time, so several vehicles start together), ``consensus`` (START_CONSENSUS),
     ``offsets`` (START_OFFSETS).
+
+    Trajectory time: a trajectory's ``t_s`` are seconds of the autopilot's clock (the plant's:
+    in SITL/HIL lockstep the simulator's, which can run slower or faster than wall time; on
+    hardware wall time). The vehicle waits for ``start_unix_s`` on its Unix clock, and from that
+    instant advances the trajectory by the autopilot's elapsed time (measured with TIMESYNC;
+    ``Status.autopilot_clock_rate``). So vehicles started together start at one instant and,
+    on one simulator, stay together; ``start_unix_s`` and every other ``*_unix_s`` keep their
+    meaning of Unix (wall) time.
     """
 
     kind: CommandKind
