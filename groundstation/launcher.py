@@ -124,29 +124,24 @@ def _px4_refusal(config: SitlConfig, mission: Mission) -> str | None:
         return "--fault injects faults into sim_link's built-in autopilot: use --autopilot sim_link"
     if config.mavlink_signing:
         return "--mavlink-signing is sim_link's; PX4 SITL's links are not signed here"
-    if mission.plant.load == "shared":
-        return (
-            f"mission {mission.name} carries a shared payload, which only --autopilot sim_link "
-            "simulates so far"
-        )
+    if mission.plant.load == "shared" and config.autopilot == "px4-sih":
+        return f"mission {mission.name} carries a shared payload: SIH flies no load (use px4)"
     if len(mission.vehicles) > px4_sitl.MAX_INSTANCES:
         return f"at most {px4_sitl.MAX_INSTANCES} PX4 instances run side by side"
     return None
 
 
 def _px4_parameters(mission: Mission) -> dict[str, str]:
-    from sim_link.physics.params import FixedLoad, SlungLoad, preset
+    """The airframe parameters for the mission's plant (its load, or its share of a shared
+    payload)."""
+    from sim_link.physics.params import preset
     from sim_link.px4_airframe import parameter_environment
 
-    plant = mission.plant
-    load = (
-        SlungLoad(plant.load_mass_kg, plant.cable_length_m)
-        if plant.load == "slung"
-        else FixedLoad(plant.load_mass_kg, (0.0, 0.0, 0.05))
-        if plant.load == "fixed"
-        else None
+    shared = mission.plant.shared_payload()
+    carried = 0.0 if shared is None else shared.mass_kg / len(mission.vehicles)
+    env = parameter_environment(
+        preset("hummingbird"), mission.plant.make_load(), carried_mass_kg=carried
     )
-    env = parameter_environment(preset("hummingbird"), load)
     return {name.removeprefix("PX4_PARAM_"): value for name, value in env.items()}
 
 

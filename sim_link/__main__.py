@@ -290,14 +290,20 @@ def hil_config_from_args(args: argparse.Namespace) -> HilConfig:
         if value not in (None, [], ()):
             option = "--" + name.replace("_", "-")
             raise ValueError(f"{option} does not apply with --hil ({why})")
-    if args.load == SHARED:
-        raise ValueError("--load shared is not available with --hil yet")
+    shared = args.load == SHARED
     lat, lon, alt = args.home
     return HilConfig(
         vehicles=args.vehicles,
         speed=args.speed,
         preset=args.preset,
-        load=LoadKind(args.load),
+        load=LoadKind.NONE if shared else LoadKind(args.load),
+        shared_payload=SharedPayload(
+            mass_kg=0.2 if args.load_mass_kg is None else args.load_mass_kg,
+            cable_length_m=1.2 if args.cable_length_m is None else args.cable_length_m,
+        )
+        if shared
+        else None,
+        payload_ring_radius_m=args.payload_ring_radius_m,
         load_mass_kg=0.1 if args.load_mass_kg is None else args.load_mass_kg,
         cable_length_m=0.6 if args.cable_length_m is None else args.cable_length_m,
         fixed_load_position_frd_m=args.fixed_load_position_frd_m,

@@ -39,6 +39,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim_link.autopilot.payload_fleet import PayloadFleet
+from sim_link.autopilot.vehicle_sim import SimulatedVehicle
 from sim_link.mavlink_endpoint import (
     LOAD_ARRAY_ID,
     LOAD_ARRAY_NAME,
@@ -47,7 +49,7 @@ from sim_link.mavlink_endpoint import (
 )
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, preset
-from sim_link.physics.plant import Plant
+from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 
 MAX_INSTANCES = 10  # PX4 SITL's -i 0..9 keep distinct offboard ports (14540+i)
 
@@ -152,6 +154,10 @@ class HilConfig:
     seed: int = 0
     duration_s: float | None = None
     lockstep_timeout_s: float = 2.0  # wall time to wait for an answer before going on
+    # One payload carried by every vehicle on its own cable (load must then be NONE); the
+    # vehicles start on a ring of this radius around home, the payload on the ground below.
+    shared_payload: SharedPayload | None = None
+    payload_ring_radius_m: float = 0.85
 
     def __post_init__(self) -> None:
         if not 1 <= self.vehicles <= MAX_INSTANCES:
@@ -180,6 +186,17 @@ class HilConfig:
         if not (math.isfinite(self.lockstep_timeout_s) and self.lockstep_timeout_s > 0):
             raise ValueError(f"lockstep_timeout_s must be > 0, got {self.lockstep_timeout_s}")
         self.make_load()
+        if self.shared_payload is not None and self.load != LoadKind.NONE:
+            raise ValueError("a shared payload replaces the vehicles' own loads: use load none")
+        radius = self.payload_ring_radius_m
+        if not (math.isfinite(radius) and 0.3 <= radius <= 10.0):
+            raise ValueError(f"payload_ring_radius_m must be in [0.3, 10], got {radius}")
+
+    def start_positions_ned_m(self) -> np.ndarray:
+        """Where each vehicle starts: on the payload's ring, or ``spacing_m`` apart east."""
+        if self.shared_payload is not None:
+            return ring_positions_ned_m(self.vehicles, self.payload_ring_radius_m)
+        return np.array([(0.0, self.spacing_m * i, 0.0) for i in range(self.vehicles)])
 
     def make_load(self) -> Load | None:
         if self.load == LoadKind.SLUNG:
@@ -205,14 +222,13 @@ class HilStats:
 class HilInstance:
     """One PX4 instance's simulator link and the vehicle it flies."""
 
-    def __init__(self, index: int, config: HilConfig, start_ned_m: Sequence[float]) -> None:
+    def __init__(self, index: int, config: HilConfig, vehicle: SimulatedVehicle) -> None:
         self.index = index
         self.system_id = index + 1
         self.config = config
-        params = preset(config.preset)
-        self.plant = Plant(params, config.make_load(), dt_s=config.dt_s)
-        self.plant.reset(position_ned_m=start_ned_m)
-        self.rotor_speed_max_rad_s = params.rotor_speed_max_rad_s
+        self.vehicle = vehicle  # its law never runs: PX4 flies it
+        self.plant = vehicle.plant
+        self.rotor_speed_max_rad_s = self.plant.params.rotor_speed_max_rad_s
         self.rotor_command_rad_s = np.zeros(4)
         self.rng = np.random.default_rng([config.seed, index])
         noise = config.noise
@@ -422,23 +438,37 @@ class HilInstance:
     def send_load(self, t_wall_s: float) -> None:
         """The load, as a motion-capture system reports it to the vehicle process."""
         p = self.plant.param_vector
-        if p[dyn.P_LOAD_MASS] <= 0.0:
+        cable = self.vehicle.cable_sample
+        payload = self.config.shared_payload
+        if cable is not None and payload is not None:
+            # This vehicle's cable to the shared payload, and the payload itself.
+            data = [
+                *cable.angles_rad,
+                *cable.rates_rad_s,
+                *cable.payload_position_ned_m,
+                *cable.payload_velocity_ned_m_s,
+                1.0 if cable.taut else 0.0,
+                payload.cable_length_m,
+                payload.mass_kg,
+            ]
+        elif p[dyn.P_LOAD_MASS] > 0.0:
+            x = self.plant.state_vector
+            pos = np.empty(3)
+            vel = np.empty(3)
+            dyn.load_kinematics(x, p, pos, vel)
+            data = [
+                x[dyn.LOAD_PHI],
+                x[dyn.LOAD_THETA],
+                x[dyn.LOAD_DPHI],
+                x[dyn.LOAD_DTHETA],
+                *pos,
+                *vel,
+                x[dyn.LOAD_TAUT],
+                p[dyn.P_CABLE],
+                p[dyn.P_LOAD_MASS],
+            ]
+        else:
             return
-        x = self.plant.state_vector
-        pos = np.empty(3)
-        vel = np.empty(3)
-        dyn.load_kinematics(x, p, pos, vel)
-        data = [
-            x[dyn.LOAD_PHI],
-            x[dyn.LOAD_THETA],
-            x[dyn.LOAD_DPHI],
-            x[dyn.LOAD_DTHETA],
-            *pos,
-            *vel,
-            x[dyn.LOAD_TAUT],
-            p[dyn.P_CABLE],
-            p[dyn.P_LOAD_MASS],
-        ]
         data += [0.0] * (58 - len(data))
         message = mavlink.MAVLink_debug_float_array_message(
             time_usec=int(t_wall_s * 1e6),
@@ -464,6 +494,23 @@ class HilInstance:
                 return
 
 
+def make_vehicles(config: HilConfig) -> list[SimulatedVehicle]:
+    """The plants, placed; a ``SimulatedVehicle`` each so a shared payload can couple them
+    (``PayloadFleet``), though PX4, not their law, commands their rotors."""
+    payload = config.shared_payload
+    vehicles = []
+    for start in config.start_positions_ned_m():
+        vehicle = SimulatedVehicle(
+            preset(config.preset),
+            config.make_load(),
+            dt_s=config.dt_s,
+            carried_mass_kg=0.0 if payload is None else payload.mass_kg / config.vehicles,
+        )
+        vehicle.reset([float(v) for v in start])
+        vehicles.append(vehicle)
+    return vehicles
+
+
 class HilWorld:
     """N plants, each flown by its own PX4 over the HIL interface, on one lockstep clock."""
 
@@ -473,9 +520,13 @@ class HilWorld:
         self.tick = 0
         self.instances: list[HilInstance] = []
         self._steps = round(config.sensor_period_s / config.dt_s)
+        self.fleet: PayloadFleet | None = None
         try:
-            for i in range(config.vehicles):
-                self.instances.append(HilInstance(i, config, (0.0, config.spacing_m * i, 0.0)))
+            vehicles = make_vehicles(config)
+            if config.shared_payload is not None:
+                self.fleet = PayloadFleet(vehicles, config.shared_payload)
+            for i, vehicle in enumerate(vehicles):
+                self.instances.append(HilInstance(i, config, vehicle))
         except BaseException:
             self.close()
             raise
@@ -518,8 +569,13 @@ class HilWorld:
         """One sensor tick: advance every plant on the motor outputs PX4 answered with, send
         the samples at the new time, then wait for every lockstepped PX4 to answer (and for
         the real-time pace, so the flight never runs faster than ``speed``)."""
-        for instance in self.instances:
-            instance.advance(self._steps)
+        if self.fleet is not None:
+            commands = np.stack([i.rotor_command_rad_s for i in self.instances])
+            self.fleet.advance_motors(commands, self._steps)
+            self.fleet.cable_samples()
+        else:
+            for instance in self.instances:
+                instance.advance(self._steps)
         self.t_s += self.config.sensor_period_s
         self.tick += 1
         for instance in self.instances:
@@ -587,8 +643,13 @@ def main(config: HilConfig) -> None:
             "sim_link: preparing the plant (the first run compiles it)", file=sys.stderr, flush=True
         )
         started = time.monotonic()
-        scratch = Plant(preset(config.preset), config.make_load(), dt_s=config.dt_s)
-        scratch.step_motors((0.0, 0.0, 0.0, 0.0))  # compile before PX4 waits on the link
+        scratch = make_vehicles(config)  # compile before PX4 waits on the link
+        if config.shared_payload is not None:
+            fleet = PayloadFleet(scratch, config.shared_payload)
+            fleet.advance_motors(np.zeros((config.vehicles, 4)), 1)
+            fleet.cable_samples()
+        else:
+            scratch[0].plant.step_motors((0.0, 0.0, 0.0, 0.0))
         prepared_s = time.monotonic() - started
         with HilWorld(config) as world:
             ports = ", ".join(
@@ -597,7 +658,8 @@ def main(config: HilConfig) -> None:
                 for i in world.instances
             )
             print(
-                f"sim_link: HIL for {config.vehicles} PX4 instance(s), load {config.load.value}, "
+                f"sim_link: HIL for {config.vehicles} PX4 instance(s), load "
+                f"{'shared payload' if config.shared_payload else config.load.value}, "
                 f"speed at most x{config.speed}; {ports}; ready after {prepared_s:.1f} s",
                 file=sys.stderr,
                 flush=True,

@@ -50,15 +50,19 @@ def _torque_units(params: QuadrotorParams) -> tuple[float, float]:
     return roll_unit, yaw_unit
 
 
-def hover_thrust(params: QuadrotorParams, load: Load | None) -> float:
-    """Collective thrust, as a fraction of the maximum, that carries vehicle and load."""
-    mass_kg = params.mass_kg + (load.mass_kg if load is not None else 0.0)
+def hover_thrust(params: QuadrotorParams, load: Load | None, carried_mass_kg: float = 0.0) -> float:
+    """Collective thrust, as a fraction of the maximum, that carries vehicle and load (and
+    ``carried_mass_kg``, a share of a payload carried by several vehicles)."""
+    mass_kg = params.mass_kg + (load.mass_kg if load is not None else 0.0) + carried_mass_kg
     thrust_max_n = 4.0 * params.thrust_coefficient_n_s2 * params.rotor_speed_max_rad_s**2
     return mass_kg * GRAVITY_M_S2 / thrust_max_n
 
 
 def airframe_parameters(
-    params: QuadrotorParams, load: Load | None, gains: ControllerGains | None = None
+    params: QuadrotorParams,
+    load: Load | None,
+    gains: ControllerGains | None = None,
+    carried_mass_kg: float = 0.0,
 ) -> list[Px4Parameter]:
     """The parameters, in the order PX4 applies them."""
     gains = gains or ControllerGains()
@@ -68,7 +72,7 @@ def airframe_parameters(
     roll_unit, yaw_unit = _torque_units(params)
     ixx, iyy, izz = params.inertia_kg_m2
     inertia_rp = max(ixx, iyy)
-    hover = hover_thrust(params, load)
+    hover = hover_thrust(params, load, carried_mass_kg)
     out: list[Px4Parameter] = [
         Px4Parameter("CA_ROTOR_COUNT", 4, "four rotors, quad-x"),
     ]
@@ -101,8 +105,8 @@ def airframe_parameters(
         Px4Parameter(
             "MPC_THR_HOVER",
             round(min(0.8, max(0.1, hover)), 3),
-            "collective thrust fraction that carries vehicle and load: "
-            "(m + m_L) g / (4 k_T w_max^2)",
+            "collective thrust fraction that carries vehicle and load (or its share of a "
+            "shared payload): (m + m_L) g / (4 k_T w_max^2)",
         ),
         Px4Parameter(
             "MPC_THR_MIN",
@@ -156,7 +160,13 @@ def airframe_parameters(
 
 
 def parameter_environment(
-    params: QuadrotorParams, load: Load | None, gains: ControllerGains | None = None
+    params: QuadrotorParams,
+    load: Load | None,
+    gains: ControllerGains | None = None,
+    carried_mass_kg: float = 0.0,
 ) -> dict[str, str]:
     """``PX4_PARAM_*`` variables for PX4's start-up script."""
-    return {f"PX4_PARAM_{p.name}": p.env_value() for p in airframe_parameters(params, load, gains)}
+    return {
+        f"PX4_PARAM_{p.name}": p.env_value()
+        for p in airframe_parameters(params, load, gains, carried_mass_kg)
+    }

@@ -114,6 +114,21 @@ class PayloadFleet:
         """``n_steps`` plant steps of every vehicle and the payload, coupled at each step."""
         self._run(np.stack([v.setpoint for v in self.vehicles])[:, None, :], int(n_steps))
 
+    def advance_motors(self, rotor_commands_rad_s: np.ndarray, n_steps: int) -> None:
+        """``n_steps`` coupled steps with the vehicles' rotor speeds commanded from outside
+        (N, 4), rad/s: an external flight controller (PX4 over ``sim_link.hil``) flies them,
+        not their own laws."""
+        commands = np.asarray(rotor_commands_rad_s, dtype=float)
+        if commands.shape != (len(self.vehicles), 4) or not np.all(np.isfinite(commands)):
+            raise ValueError(f"rotor_commands_rad_s must be ({len(self.vehicles)}, 4) finite")
+        for vehicle, command in zip(self.vehicles, commands, strict=True):
+            vehicle.controller_state[ctl.CS_WCMD : ctl.CS_WCMD + 4] = command
+        self._run(
+            np.stack([v.setpoint for v in self.vehicles])[:, None, :],
+            int(n_steps),
+            external_motors=True,
+        )
+
     def fly(self, references: np.ndarray, steps_per_sample: int) -> tuple[np.ndarray, np.ndarray]:
         """Fly (N, K, NSP) setpoints, each held ``steps_per_sample`` steps; returns the payload
         positions (K, 3) and the vehicles' suspension points (N, K, 3) after each sample."""
@@ -124,7 +139,9 @@ class PayloadFleet:
             )
         return self._run(refs, int(steps_per_sample))
 
-    def _run(self, references: np.ndarray, steps_per_sample: int) -> tuple[np.ndarray, np.ndarray]:
+    def _run(
+        self, references: np.ndarray, steps_per_sample: int, *, external_motors: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
         vehicles = self.vehicles
         xs = np.stack([v.plant.state_vector for v in vehicles])
         ps = np.stack([v.plant.param_vector for v in vehicles])
@@ -163,6 +180,7 @@ class PayloadFleet:
             body.tensions_n,
             payload_log,
             attach_log,
+            external_motors,
         )
         steps = samples * steps_per_sample
         for i, vehicle in enumerate(vehicles):
@@ -213,6 +231,7 @@ def _fly_coupled(
     tensions: np.ndarray,
     payload_log: np.ndarray,
     attach_log: np.ndarray,
+    external_motors: bool,
 ) -> int:
     point = np.empty(3)
     for k in range(references.shape[1]):
@@ -230,6 +249,7 @@ def _fly_coupled(
             constants,
             cable_forces,
             tensions,
+            external_motors,
         )
         for a in range(3):
             payload_log[k, a] = body[a]
@@ -259,10 +279,12 @@ def _advance_coupled(
     constants: np.ndarray,
     cable_forces: np.ndarray,
     tensions: np.ndarray,
+    external_motors: bool,
 ) -> int:
     """The coupled step of ``PayloadFleet.advance`` on flat arrays (see ``shared_payload``):
     cable forces from the states at the start of each step, then every vehicle (law and RK4
-    with its cable force held) and the payload (semi-implicit Euler) advance one step."""
+    with its cable force held) and the payload (semi-implicit Euler) advance one step. With
+    ``external_motors`` the laws do not run: the rotor commands already in ``css`` fly."""
     n = xs.shape[0]
     rotation = np.empty((3, 3))
     wcmd = np.empty(4)
@@ -309,7 +331,7 @@ def _advance_coupled(
             fy -= cable_forces[i, 1]
             fz -= cable_forces[i, 2]
         for i in range(n):
-            if (step_index + k) % decimation == 0:
+            if not external_motors and (step_index + k) % decimation == 0:
                 laws.update(xs[i], css[i], cps[i], sps[i], dt * decimation)
             for r in range(4):
                 wcmd[r] = css[i, ctl.CS_WCMD + r]

@@ -57,18 +57,19 @@ def _fake_build(folder: Path) -> Path:
 @pytest.mark.parametrize(
     ("args", "reason"),
     [
-        (["--fault", "motor:vehicle=1,index=0@t=5"], "--fault"),
-        (["--mavlink-signing"], "--mavlink-signing"),
-        (["--mission", "consensus-payload", "--vehicles", "4"], "shared payload"),
+        (["--autopilot", "px4", "--fault", "motor:vehicle=1,index=0@t=5"], "sim_link"),
+        (["--autopilot", "px4", "--mavlink-signing"], "sim_link"),
+        (["--autopilot", "px4-sih", "--mission", "consensus-payload"], "SIH flies no load"),
+        (["--autopilot", "px4-sih", "--sensor-noise", "0"], "--autopilot px4"),
     ],
 )
-def test_what_only_sim_link_simulates_is_refused_with_px4(
+def test_what_the_backend_cannot_do_is_refused_before_anything_starts(
     tmp_path: Path, args: list[str], reason: str
 ) -> None:
     build = _fake_build(tmp_path)
-    result = _sitl("--autopilot", "px4", "--px4-dir", str(build), *args)
+    result = _sitl("--px4-dir", str(build), *args)
     assert result.returncode == 2, result.stderr
-    assert reason in result.stderr and "sim_link" in result.stderr
+    assert reason in result.stderr, result.stderr
 
 
 def test_find_px4_dir_accepts_a_build_layout(tmp_path: Path) -> None:

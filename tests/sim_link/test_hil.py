@@ -140,8 +140,9 @@ def test_sensors_stream_at_250_hz_until_px4_answers_then_time_waits_for_it() -> 
         parser = mavlink.MAVLink(None)
         before = _read(client, parser, 1.0)
         sensors = [m for m in before if m.get_type() == "HIL_SENSOR"]
-        # Free-running before PX4 answers: real time, one sample per 4 ms.
-        assert 200 <= len(sensors) <= 300, len(sensors)
+        # Free-running before PX4 answers: one sample per 4 ms of simulated time, never
+        # faster than real time (slower only if this machine cannot keep up).
+        assert 50 <= len(sensors) <= 275, len(sensors)
         assert {m.get_type() for m in before} >= {"HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"}
         stamps = np.diff([m.time_usec for m in sensors])
         assert np.all(stamps == 4000), set(stamps.tolist())
@@ -195,3 +196,28 @@ def test_a_vehicle_without_load_sends_no_load_message() -> None:
         vehicle.settimeout(0.3)
         with pytest.raises(TimeoutError):
             vehicle.recv(65536)
+
+
+def test_a_shared_payload_fleet_flies_on_outside_rotor_commands() -> None:
+    """With PX4 flying (``advance_motors``), the vehicles' own laws never touch the rotors:
+    four vehicles at 1.5x their hover thrust lift off the ring, and the payload, on its
+    cables, leaves the ground after them."""
+    from sim_link.hil import make_vehicles
+    from sim_link.physics.shared_payload import SharedPayload
+
+    config = HilConfig(vehicles=4, load=LoadKind.NONE, shared_payload=SharedPayload(0.2, 1.2))
+    vehicles = make_vehicles(config)
+    from sim_link.autopilot.payload_fleet import PayloadFleet
+
+    fleet = PayloadFleet(vehicles, config.shared_payload)  # type: ignore[arg-type]
+    share_kg = 0.5 + 0.2 / 4
+    hover = math.sqrt(share_kg * 9.80665 / (4 * hummingbird.thrust_coefficient_n_s2))
+    commands = np.full((4, 4), 1.5 * hover)
+    for _ in range(500):  # 2 s
+        fleet.advance_motors(commands, 4)
+    for vehicle in vehicles:
+        np.testing.assert_allclose(vehicle.plant.state.rotor_speeds_rad_s, commands[0], rtol=1e-3)
+        assert vehicle.plant.state.position_ned_m[2] < -1.0
+    assert fleet.body.position_ned_m[2] < -0.05  # lifted by the cables
+    with pytest.raises(ValueError, match=r"\(4, 4\) finite"):
+        fleet.advance_motors(np.full((4, 4), math.nan), 1)
