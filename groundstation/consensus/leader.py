@@ -14,7 +14,11 @@ from vehicle.interface import Telemetry, Trajectory, VehicleMode
 
 class VirtualLeader:
     """Publishes ``trajectory`` (started at ``start_unix_s``) as telemetry of ``vehicle_id``
-    from a thread until ``stop()``; ``pause()`` silences it (a lost leader link)."""
+    from a thread until ``stop()``; ``pause()`` silences it (a lost leader link).
+
+    From the start on it flies on the followers' clock, as they do: each wall second advances
+    the trajectory by ``clock_rate()`` seconds (their autopilots' clock rate, 1 on hardware;
+    in lockstep SITL/HIL the simulator's, which a busy machine slows)."""
 
     def __init__(
         self,
@@ -23,6 +27,7 @@ class VirtualLeader:
         start_unix_s: float,
         publish: Callable[[bytes], None],
         rate_hz: float = 50.0,
+        clock_rate: Callable[[], float] = lambda: 1.0,
     ) -> None:
         self.vehicle_id = vehicle_id
         self.trajectory = trajectory
@@ -32,11 +37,29 @@ class VirtualLeader:
         self._stop = threading.Event()
         self._paused = threading.Event()
         self._seq = 0
+        self._clock_rate = clock_rate
+        self._trajectory_t_s = math.nan  # on the followers' clock, from the start
+        self._last_monotonic_s = math.nan
         self._thread = threading.Thread(target=self._run, name="virtual-leader", daemon=True)
         self._thread.start()
 
-    def telemetry(self, now_unix_s: float) -> Telemetry:
-        t = now_unix_s - self.start_unix_s
+    def trajectory_time(self, now_unix_s: float, now_monotonic_s: float) -> float:
+        """Seconds into the trajectory: wall seconds before the start, then the followers'
+        clock (integrated rate; a rate that is not finite and positive counts as 1)."""
+        wall = now_unix_s - self.start_unix_s
+        if wall <= 0.0 or not math.isfinite(self._trajectory_t_s):
+            self._trajectory_t_s = wall
+        else:
+            rate = self._clock_rate()
+            rate = rate if math.isfinite(rate) and rate > 0.0 else 1.0
+            self._trajectory_t_s += max(0.0, now_monotonic_s - self._last_monotonic_s) * rate
+        self._last_monotonic_s = now_monotonic_s
+        return self._trajectory_t_s
+
+    def telemetry(self, now_unix_s: float, t: float | None = None) -> Telemetry:
+        """The leader at ``t`` s into its trajectory (default: wall seconds since the start)."""
+        if t is None:
+            t = now_unix_s - self.start_unix_s
         sample = self.trajectory.sample(t)
         tracking = t <= self.trajectory.duration_s
         self._seq += 1
@@ -68,7 +91,9 @@ class VirtualLeader:
         while not self._stop.is_set():
             if not self._paused.is_set():
                 try:
-                    self._publish(self.telemetry(time.time()).encode())
+                    now = time.time()
+                    t = self.trajectory_time(now, time.monotonic())
+                    self._publish(self.telemetry(now, t).encode())
                 except Exception:  # session closing under us
                     return
             next_t += self._period_s

@@ -30,6 +30,7 @@ from groundstation.runner import (
     Progress,
     ProgressRefresher,
     check_limits,
+    clock_rate,
     plan,
     rounded,
     shared_payload_plant,
@@ -235,8 +236,13 @@ def run_consensus_mission(
                 on_plan(i, shifted(leader_trajectory, offset))
         start = time.time() + 1.5 + 0.5 * len(ids)
         if spec.virtual:
+            followers = [i for i in ids if i != spec.leader_id]
             virtual = VirtualLeader(
-                spec.leader_id, leader_trajectory, start, link.telemetry_publisher(spec.leader_id)
+                spec.leader_id,
+                leader_trajectory,
+                start,
+                link.telemetry_publisher(spec.leader_id),
+                clock_rate=lambda: clock_rate(link, followers),
             )
         else:
             reply = link.send(

@@ -3,6 +3,7 @@ commands it builds, and the sync-error series in the Rerun recording."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +118,21 @@ def test_virtual_leader_speaks_like_a_vehicle() -> None:
     assert_allclose(moving.position_ned_m, [0.5, 0.0, -1.5])
     assert Telemetry.decode(leader.telemetry(1003.0).encode()).mode == VehicleMode.HOVER
     assert sent and all(Telemetry.decode(p).vehicle_id == 200 for p in sent)
+
+
+def test_virtual_leader_flies_on_the_followers_clock_from_the_start() -> None:
+    """Followers fly their trajectories on their autopilots' clock (a lockstep simulator may
+    run at half speed): the leader's trajectory time advances at their rate too."""
+    trajectory = SampledTrajectory("l", [0.0, 2.0], [[0, 0, -1.5], [1.0, 0, -1.5]])
+    rates = [0.5]
+    leader = VirtualLeader(200, trajectory, 1000.0, lambda _: None, clock_rate=lambda: rates[0])
+    leader.stop()
+    assert leader.trajectory_time(999.0, 50.0) == pytest.approx(-1.0)  # wall before the start
+    assert leader.trajectory_time(1000.0, 51.0) == pytest.approx(0.0)
+    assert leader.trajectory_time(1002.0, 53.0) == pytest.approx(1.0)  # 2 wall s at 0.5
+    rates[0] = math.nan  # unreported: counts as 1
+    assert leader.trajectory_time(1003.0, 54.0) == pytest.approx(2.0)
+    assert Telemetry.decode(leader.telemetry(1003.0, 1.0).encode()).mode == VehicleMode.TRACKING
 
 
 def test_sync_errors_interpolate_the_leader_and_subtract_the_offset() -> None:
