@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -187,7 +188,9 @@ def _step_results(traces: dict[str, list[list[float]]]) -> dict[str, Any]:
     }
 
 
-def bench_autopilots(px4_dir: Path | None, plot: Path | None = None) -> dict[str, Any]:
+def bench_autopilots(
+    px4_dir: Path | None, plot: Path | None = None, report: Path | None = None
+) -> dict[str, Any]:
     """Both backends, every measurement; raises ``px4_sitl.Px4Error`` without PX4."""
     directory = px4_sitl.find_px4_dir(px4_dir)
     logs = Path(tempfile.mkdtemp(prefix="loadlift-bench-autopilots-"))
@@ -219,7 +222,72 @@ def bench_autopilots(px4_dir: Path | None, plot: Path | None = None) -> dict[str
     if plot is not None:
         _plot(traces, results, plot)
         out["plot"] = str(plot)
+    if report is not None:
+        _report(out, report, plot)
+        out["report"] = str(report)
     return out
+
+
+def _report(out: dict[str, Any], path: Path, plot: Path | None) -> None:
+    from groundstation.bench_report import table, write_report
+
+    rows = []
+    for method in METHODS:
+        for backend in BACKENDS:
+            m = out[backend]["missions"][method]
+            rows.append(
+                [method, backend, m["tracking_rms_m"], m["tracking_max_m"], m["residual_swing_deg"]]
+            )
+    steps = []
+    for backend in BACKENDS:
+        for step in ("north_step", "yaw_step"):
+            s = out[backend][step]
+            steps.append(
+                [
+                    step.replace("_", " "),
+                    backend,
+                    s["rise_time_s"],
+                    s["overshoot"],
+                    s["settling_time_s"],
+                ]
+            )
+    ratios = out["standin_tracking_rms_vs_px4"]
+    sections = [
+        (
+            "Reference maneuver through the stack",
+            table(
+                [
+                    "plan",
+                    "autopilot",
+                    "tracking RMS (m)",
+                    "tracking max (m)",
+                    "residual swing (deg)",
+                ],
+                rows,
+            )
+            + "\n\n"
+            + f"DP residual / cubic residual: sim_link {out['sim_link']['dp_residual_vs_cubic']}, "
+            f"PX4 {out['px4']['dp_residual_vs_cubic']}. Stand-in tracking RMS / PX4's: "
+            f"cubic {ratios['cubic']}, dp {ratios['dp']} (within 25 %: "
+            f"{'yes' if out['standin_within_25_percent'] else 'no'}).",
+        ),
+        (
+            "Offboard steps from a 1.5 m hover",
+            table(["step", "autopilot", "rise 10-90 % (s)", "overshoot", "settled (s)"], steps)
+            + "\n\nSettled: within 5 % of 1 m (north) or 5 deg (yaw) from then on.",
+        ),
+    ]
+    if plot is not None:
+        relative = os.path.relpath(plot.resolve(), path.resolve().parent)
+        sections.append(("Figure", f"![step responses and bars]({relative})"))
+    write_report(
+        path,
+        "sim_link's PX4 stand-in against real PX4 on the same plant",
+        "`loadlift bench autopilots --plot PNG --report MD`: the hummingbird with the 0.1 kg "
+        "load on 0.6 m, flown by sim_link's stand-in and by real PX4 SITL over the HIL "
+        "interface (docs/px4-hil.md).",
+        sections,
+    )
 
 
 def _plot(

@@ -101,10 +101,27 @@ def _one_fleet(px4_dir: Path, vehicles: int, duration_s: float, logs: Path) -> d
 
 
 def bench_hil(
-    vehicle_counts: Sequence[int], duration_s: float, px4_dir: Path | None
+    vehicle_counts: Sequence[int],
+    duration_s: float,
+    px4_dir: Path | None,
+    report: Path | None = None,
 ) -> dict[str, Any]:
     """One run per fleet size; raises ``px4_sitl.Px4Error`` when PX4 is missing or stalls."""
     directory = px4_sitl.find_px4_dir(px4_dir)
     logs = Path(tempfile.mkdtemp(prefix="loadlift-bench-hil-"))
     runs = [_one_fleet(directory, n, duration_s, logs) for n in vehicle_counts]
-    return {"benchmark": "hil", "duration_s": duration_s, "logs": str(logs), "runs": runs}
+    out = {"benchmark": "hil", "duration_s": duration_s, "logs": str(logs), "runs": runs}
+    if report is not None:
+        from groundstation.bench_report import table, write_report
+
+        keys = [k for k in runs[0] if k != "measured_wall_s"]
+        write_report(
+            report,
+            "Real PX4 in lockstep on sim_link's plant",
+            f"`loadlift bench hil --px4-instances {','.join(map(str, vehicle_counts))} "
+            f"--duration-s {duration_s:g}`: PX4 SITL instances standing disarmed on the plant "
+            "(estimator and every control loop running), each over its own HIL link.",
+            [("Runs", table(keys, [[run[k] for k in keys] for run in runs]))],
+        )
+        out["report"] = str(report)
+    return out

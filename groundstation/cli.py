@@ -63,7 +63,7 @@ def _bench(args: argparse.Namespace) -> int:
             )
             return 2
         try:
-            result = bench_hil(counts, args.duration_s, args.px4_dir)
+            result = bench_hil(counts, args.duration_s, args.px4_dir, args.report)
         except (Px4Error, RuntimeError, OSError) as error:
             print(f"loadlift bench hil: error: {error}", file=sys.stderr)
             return 1
@@ -72,7 +72,7 @@ def _bench(args: argparse.Namespace) -> int:
         from groundstation.px4_sitl import Px4Error
 
         try:
-            result = bench_autopilots(args.px4_dir, args.plot)
+            result = bench_autopilots(args.px4_dir, args.plot, args.report)
         except (Px4Error, RuntimeError, OSError) as error:
             print(f"loadlift bench autopilots: error: {error}", file=sys.stderr)
             return 1
@@ -252,6 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     hil.add_argument("--duration-s", type=float, default=20.0, help="measured time per size")
     hil.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="PATH.md",
+        help="also write a dated Markdown results page (docs/results/)",
+    )
+    hil.add_argument(
         "--px4-dir",
         type=Path,
         default=None,
@@ -272,6 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     autopilots.add_argument(
         "--plot", type=Path, default=None, metavar="PATH.png", help="step responses and bars"
+    )
+    autopilots.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="PATH.md",
+        help="also write a dated Markdown results page (docs/results/)",
     )
     from groundstation.fault_cli import add_fault_bench_options
 
