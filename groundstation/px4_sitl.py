@@ -17,6 +17,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -158,6 +159,16 @@ class Px4Instance:
             self.popen.wait(timeout=timeout_s)
 
 
+def _end_with_parent() -> None:
+    """In the child before exec: SIGTERM it when the process that started it dies (Linux
+    PR_SET_PDEATHSIG), so a launcher killed outright leaves no PX4 running."""
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def _lay_out_workdir(px4_dir: Path, workdir: Path) -> Path:
     """``workdir/bin`` with ``px4`` and the ``px4-<module>`` links PX4's start-up calls."""
     bin_dir = workdir / "bin"
@@ -213,6 +224,7 @@ def start_instance(
             stdout=output,
             stderr=subprocess.STDOUT,
             start_new_session=True,
+            preexec_fn=_end_with_parent if sys.platform.startswith("linux") else None,
         )
     except OSError as error:
         raise Px4Error(f"cannot start {px4}: {error}") from None
@@ -339,8 +351,6 @@ def px4_on_the_plant(
 ) -> Iterator[list[Px4Instance]]:
     """``python -m sim_link --hil`` and ``vehicles`` real PX4 instances flying it, each one's
     local frame on the plant's arena frame; everything ends on leaving the block."""
-    import sys
-
     from sim_link.mavlink_endpoint import Home
 
     base = free_instance_base(vehicles)
