@@ -347,6 +347,7 @@ def px4_on_the_plant(
     vehicles: int = 1,
     speed: float = 1.0,
     load: str = "slung",
+    sensor_noise: float = 1.0,
     extra_env: Mapping[str, str] | None = None,
 ) -> Iterator[list[Px4Instance]]:
     """``python -m sim_link --hil`` and ``vehicles`` real PX4 instances flying it, each one's
@@ -374,6 +375,8 @@ def px4_on_the_plant(
                 str(OFFBOARD_PORT_BASE + base),
                 "--speed",
                 str(speed),
+                "--sensor-noise",
+                str(sensor_noise),
             ],
             cwd=REPO_ROOT,
             env=env,
