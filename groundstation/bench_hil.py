@@ -31,6 +31,7 @@ def _one_fleet(px4_dir: Path, vehicles: int, duration_s: float, logs: Path) -> d
     config = HilConfig(
         vehicles=vehicles,
         hil_port_base=px4_sitl.SIMULATOR_PORT_BASE + base,
+        system_id_base=base + 1,
         load_port_base=px4_sitl.OFFBOARD_PORT_BASE + base,
     )
     parameters = {

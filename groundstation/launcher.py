@@ -253,6 +253,8 @@ def run_sitl(config: SitlConfig) -> int:
                 str(vehicles),
                 "--hil-port-base",
                 str(px4_sitl.SIMULATOR_PORT_BASE + px4_base),
+                "--system-id-base",
+                str(px4_base + 1),
                 "--offboard-port-base",
                 str(px4_sitl.OFFBOARD_PORT_BASE + px4_base),
                 "--sensor-noise",

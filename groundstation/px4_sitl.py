@@ -371,6 +371,8 @@ def px4_on_the_plant(
                 load,
                 "--hil-port-base",
                 str(SIMULATOR_PORT_BASE + base),
+                "--system-id-base",
+                str(base + 1),
                 "--offboard-port-base",
                 str(OFFBOARD_PORT_BASE + base),
                 "--speed",

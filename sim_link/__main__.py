@@ -191,6 +191,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--hil-port-base", type=int, default=4560, help="TCP port PX4 instance 0 connects to"
     )
     hil.add_argument(
+        "--system-id-base",
+        type=int,
+        default=1,
+        help="MAVLink system id of the first PX4 (PX4 SITL instance i has i+1); the load "
+        "message of vehicle i goes out under system id BASE+i",
+    )
+    hil.add_argument(
         "--sensor-noise",
         type=float,
         default=1.0,
@@ -310,6 +317,7 @@ def hil_config_from_args(args: argparse.Namespace) -> HilConfig:
         home=Home(lat, lon, alt),
         spacing_m=args.spacing_m,
         hil_port_base=args.hil_port_base,
+        system_id_base=args.system_id_base,
         load_host=args.remote_host,
         load_port_base=args.offboard_port_base,
         noise=SensorNoise().scaled(args.sensor_noise),

@@ -22,6 +22,7 @@ process's MAVLink port (UDP 14540+i, where the vehicle listens for PX4 too), not
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import selectors
@@ -71,6 +72,7 @@ _GPS_PERIOD_TICKS = 25  # 10 Hz at 250 Hz
 _STATE_PERIOD_TICKS = 5  # 50 Hz
 _LOAD_PERIOD_TICKS = 5  # 50 Hz
 _MAG_PERIOD_TICKS = 2  # 125 Hz
+_HEARTBEAT_PERIOD_TICKS = 250  # 1 Hz, the load source's
 _BARO_PERIOD_TICKS = 5  # 50 Hz
 
 
@@ -148,6 +150,7 @@ class HilConfig:
     sensor_period_s: float = 0.004
     hil_host: str = "127.0.0.1"
     hil_port_base: int = 4560
+    system_id_base: int = 1  # MAVLink system id of the first PX4 (PX4 SITL: instance + 1)
     load_host: str = "127.0.0.1"
     load_port_base: int = 14540  # the vehicle process's MAVLink port for instance 0
     noise: SensorNoise = field(default_factory=SensorNoise)
@@ -172,6 +175,10 @@ class HilConfig:
             raise ValueError(
                 f"sensor_period_s ({self.sensor_period_s}) must be a whole multiple of dt_s "
                 f"({self.dt_s})"
+            )
+        if not 1 <= self.system_id_base <= 255 - self.vehicles:
+            raise ValueError(
+                f"system_id_base must be in 1..{255 - self.vehicles}, got {self.system_id_base}"
             )
         for name in ("hil_port_base", "load_port_base"):
             base = getattr(self, name)
@@ -224,7 +231,7 @@ class HilInstance:
 
     def __init__(self, index: int, config: HilConfig, vehicle: SimulatedVehicle) -> None:
         self.index = index
-        self.system_id = index + 1
+        self.system_id = config.system_id_base + index  # the PX4 it serves (the load's too)
         self.config = config
         self.vehicle = vehicle  # its law never runs: PX4 flies it
         self.plant = vehicle.plant
@@ -435,6 +442,11 @@ class HilInstance:
             )
         )
 
+    def plant_has_load(self) -> bool:
+        return self.config.shared_payload is not None or (
+            self.plant.param_vector[dyn.P_LOAD_MASS] > 0.0
+        )
+
     def send_load(self, t_wall_s: float) -> None:
         """The load, as a motion-capture system reports it to the vehicle process."""
         p = self.plant.param_vector
@@ -476,11 +488,26 @@ class HilInstance:
             array_id=LOAD_ARRAY_ID,
             data=[float(v) for v in data],
         )
-        try:
+        self._send_load_link(message)
+        self.stats.load_messages += 1
+
+    def send_load_heartbeat(self) -> None:
+        """The load source is its own component; it must not look like an autopilot."""
+        self._send_load_link(
+            mavlink.MAVLink_heartbeat_message(
+                type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                autopilot=mavlink.MAV_AUTOPILOT_INVALID,
+                base_mode=0,
+                custom_mode=0,
+                system_status=mavlink.MAV_STATE_ACTIVE,
+                mavlink_version=3,
+            )
+        )
+
+    def _send_load_link(self, message: mavlink.MAVLink_message) -> None:
+        # Nobody listening yet is fine: a motion-capture stream is not acknowledged either.
+        with contextlib.suppress(OSError):
             self.load_sock.sendto(message.pack(self.load_encoder), self.load_remote)
-            self.stats.load_messages += 1
-        except OSError:
-            pass  # nobody listens yet: a motion-capture stream is not acknowledged either
 
     def drain_load_socket(self) -> None:
         """The vehicle process answers every remote it hears from; what it sends here is
@@ -582,6 +609,8 @@ class HilWorld:
             instance.send_sensors(self.tick, self.t_s)
             if self.tick % _LOAD_PERIOD_TICKS == 0:
                 instance.send_load(time.time())
+            if self.tick % _HEARTBEAT_PERIOD_TICKS == 0 and instance.plant_has_load():
+                instance.send_load_heartbeat()
         deadline = time.monotonic() + self.config.lockstep_timeout_s
         pace = wall_start_s + self.t_s / self.config.speed
         while not stop.is_set():

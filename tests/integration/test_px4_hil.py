@@ -7,6 +7,7 @@ import asyncio
 import json
 import math
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -160,7 +161,30 @@ def test_a_90_deg_yaw_step_is_reached_within_5_deg_in_8_s_on_real_px4(tmp_path: 
 @pytest.mark.timeout(420)
 def test_the_default_mission_flown_by_real_px4_with_the_slung_load(tmp_path: Path) -> None:
     before = loadlift_processes()
-    result = subprocess.run(
+    # PX4 instance slot taken by someone else: the run moves to the next one, and the load
+    # (sent under that instance's system id) must still reach the vehicle process.
+    held = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    held.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + px4_sitl.free_instance_base(1)))
+    try:
+        result = _fly_default_mission(tmp_path)
+    finally:
+        held.close()
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["ok"] is True and summary["autopilot"] == "px4", summary
+    (vehicle,) = summary["vehicles"]
+    # The load reached the vehicle process (as from motion capture) and swung, but settled.
+    assert 0.0 < vehicle["residual_swing_deg"] < 5.0, vehicle
+    assert vehicle["tracking_rms_m"] < 0.3, vehicle
+    assert vehicle["failsafe_events"] == 0 and vehicle["rejected_inputs"] == 0, vehicle
+    # PX4, sim_link and every other child ended with the run.
+    assert wait_until(lambda: not (loadlift_processes() - before), 10.0), (
+        loadlift_processes() - before
+    )
+
+
+def _fly_default_mission(tmp_path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
         [
             sys.executable,
             "-m",
@@ -179,16 +203,4 @@ def test_the_default_mission_flown_by_real_px4_with_the_slung_load(tmp_path: Pat
         capture_output=True,
         text=True,
         timeout=400,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    summary = json.loads(result.stdout.strip().splitlines()[-1])
-    assert summary["ok"] is True and summary["autopilot"] == "px4", summary
-    (vehicle,) = summary["vehicles"]
-    # The load reached the vehicle process (as from motion capture) and swung, but settled.
-    assert 0.0 < vehicle["residual_swing_deg"] < 5.0, vehicle
-    assert vehicle["tracking_rms_m"] < 0.3, vehicle
-    assert vehicle["failsafe_events"] == 0 and vehicle["rejected_inputs"] == 0, vehicle
-    # PX4, sim_link and every other child ended with the run.
-    assert wait_until(lambda: not (loadlift_processes() - before), 10.0), (
-        loadlift_processes() - before
     )
