@@ -9,7 +9,6 @@ MAVSDK from a 1.5 m hover: 1 m north, then 90 deg of yaw (rise time, overshoot, 
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import json
 import math
@@ -17,7 +16,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -110,50 +108,33 @@ def _autopilot(backend: str, px4_dir: Path, logs: Path) -> Iterator[str]:
         child.stop()
 
 
-def _yaw(q: tuple[float, float, float, float]) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-async def _fly_steps(url: str) -> dict[str, list[list[float]]]:
-    from vehicle.autopilot import AutopilotLink
-
-    async with AutopilotLink(url) as link:
-        await link.wait_healthy(60.0)
-        await link.arm()
-        await link.takeoff(1.5)
-        deadline = time.monotonic() + 40.0
-        while -link.state.position_ned_m[2] < 1.35:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"no take-off to 1.5 m: at {link.state.position_ned_m}")
-            await asyncio.sleep(0.05)
-        await asyncio.sleep(2.0)  # PX4 settles its take-off before the offboard switch
-        hover = tuple(link.state.position_ned_m)
-        yaw0 = _yaw(link.state.quaternion_wxyz)
-        await link.start_offboard(hover, yaw0)
-
-        async def hold(target: tuple[float, ...], yaw: float, seconds: float) -> list[list[float]]:
-            trace = []
-            started = time.monotonic()
-            while (now := time.monotonic() - started) < seconds:
-                await link.send_trajectory_setpoint(target, (0, 0, 0), (0, 0, 0), yaw)
-                state = link.state
-                trace.append(
-                    [
-                        now,
-                        state.position_ned_m[0] - hover[0],
-                        math.remainder(_yaw(state.quaternion_wxyz) - yaw0, 2 * math.pi),
-                    ]
-                )
-                await asyncio.sleep(0.02)
-            return trace
-
-        await hold(hover, yaw0, 3.0)
-        north = (hover[0] + STEP_NORTH_M, hover[1], hover[2])
-        north_trace = await hold(north, yaw0, STEP_RECORD_S)
-        yaw_trace = await hold(north, yaw0 + STEP_YAW_RAD, STEP_RECORD_S)
-        await link.land()
-        return {"north": north_trace, "yaw": yaw_trace}
+def _fly_steps(url: str, logs: Path) -> dict[str, list[list[float]]]:
+    """The steps, flown by ``python -m vehicle.step_response`` (MAVSDK is the vehicle side's)."""
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vehicle.step_response",
+            "--autopilot",
+            url,
+            "--north-m",
+            str(STEP_NORTH_M),
+            "--yaw-deg",
+            str(math.degrees(STEP_YAW_RAD)),
+            "--record-s",
+            str(STEP_RECORD_S),
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    (logs / "step_response.log").write_text(result.stderr)
+    lines = result.stdout.strip().splitlines()
+    if result.returncode != 0 or not lines:
+        raise RuntimeError(f"the step flight on {url} failed:\n{result.stderr[-800:]}")
+    traces: dict[str, list[list[float]]] = json.loads(lines[-1])
+    return traces
 
 
 def step_metrics(t: np.ndarray, y: np.ndarray, final: float, band: float) -> dict[str, float]:
@@ -199,7 +180,7 @@ def bench_autopilots(
     for backend in BACKENDS:
         missions = {m: _fly_mission(backend, m, directory, logs) for m in METHODS}
         with _autopilot(backend, directory, logs) as url:
-            traces[backend] = asyncio.run(_fly_steps(url))
+            traces[backend] = _fly_steps(url, logs)
         results[backend] = {"missions": missions, **_step_results(traces[backend])}
         results[backend]["dp_residual_vs_cubic"] = round(
             missions["dp"]["residual_swing_deg"] / missions["cubic"]["residual_swing_deg"], 3
