@@ -196,10 +196,11 @@ def _sim(args: argparse.Namespace) -> int:
 
 def _add_sim_link_analyses(commands: Any, analyses: Any) -> None:
     """The plant-side analyses (CoG step, stability) and the self-tuning."""
+    from groundstation.planning.cli_identify import add_identify_arguments
     from sim_link.analysis.cli import add_analyze_parsers, add_tune_parser
 
     add_analyze_parsers(analyses)
-    add_tune_parser(commands)
+    add_identify_arguments(add_tune_parser(commands, controller_required=False))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -65,6 +65,8 @@ class TrajectorySpec:
     hold_s: float
     waypoints_ned_m: tuple[tuple[float, float, float], ...]
     file: str | None = None  # method "file": a trajectory `loadlift learn --save-trajectory` wrote
+    # dp (closed-loop) and navigate: an identified tracking model (`loadlift tune --identify`)
+    tracking_model: str | None = None
 
 
 @dataclass(frozen=True)
@@ -220,6 +222,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             "waypoints_ned_m",
             "dp_model",
             "file",
+            "tracking_model",
         },
     )
     method = t.get("method", "cubic")
@@ -246,8 +249,12 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
     trajectory_file = None
     if method == "file":
         trajectory_file = _trajectory_file(t.get("file"), source)
+    tracking_model = None
+    if "tracking_model" in t:
+        tracking_model = _tracking_model_file(t["tracking_model"], source, method, dp_model)
     trajectory = TrajectorySpec(
         file=trajectory_file,
+        tracking_model=tracking_model,
         method=method,
         dp_model=dp_model,
         altitude_m=reader.number(t, "trajectory.altitude_m", 1.5, low=0.3, high=100.0),
@@ -414,6 +421,31 @@ def _trajectory_file(value: object, source: str) -> str:
         load_trajectory_file(path)
     except ValueError as error:
         raise MissionError(f"{source}: trajectory.file: {error}") from None
+    return str(path)
+
+
+def _tracking_model_file(value: object, source: str, method: str, dp_model: str) -> str:
+    """The identified tracking model's path (relative to the mission's folder), checked now."""
+    if not (method == "navigate" or (method == "dp" and dp_model == "closed-loop")):
+        raise MissionError(
+            f"{source}: trajectory.tracking_model: only the closed-loop DP (method 'dp', "
+            f"dp_model 'closed-loop') and 'navigate' use a tracking model; method is {method!r}"
+            + (f" with dp_model {dp_model!r}" if method == "dp" else "")
+        )
+    if not isinstance(value, str) or not value:
+        raise MissionError(
+            f"{source}: trajectory.tracking_model: must be the path of a model file "
+            "`loadlift tune --identify` wrote"
+        )
+    path = Path(value)
+    if not path.is_absolute():
+        path = Path(source).parent / path
+    from groundstation.planning.identify import load_model
+
+    try:
+        load_model(path)
+    except ValueError as error:
+        raise MissionError(f"{source}: trajectory.tracking_model: {error}") from None
     return str(path)
 
 

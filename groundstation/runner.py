@@ -121,6 +121,11 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
             limits=mission.limits,
             sync_error_bound_m=0.045 if mission.consensus is not None else None,
         ).trajectory
+    tracking = None
+    if spec.tracking_model is not None:
+        from groundstation.planning.identify import load_model
+
+        tracking = load_model(spec.tracking_model)
     result = plan_trajectory(
         spec.method,
         start_ned_m,
@@ -130,6 +135,7 @@ def plan(mission: Mission, start_ned_m: np.ndarray, vehicle_id: int) -> Trajecto
         load,
         dp_model=spec.dp_model,
         trajectory_id=trajectory_id,
+        tracking=tracking,
     )
     return result.trajectory
 

@@ -65,6 +65,14 @@ def add_plan_parser(subparsers: Any) -> None:
         ),
     )
     swing.add_argument(
+        "--tracking-model",
+        type=Path,
+        default=None,
+        metavar="MODEL.json",
+        help="dp closed-loop: plan with this identified tracking model (`loadlift tune "
+        "--identify`) instead of the stand-in's gains; the flight stays on the stand-in",
+    )
+    swing.add_argument(
         "--max-rollouts",
         type=int,
         default=None,
@@ -165,6 +173,16 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
             )
         if shared and not 2 <= args.vehicles <= 4:
             raise ValueError(f"--vehicles must be 2..4 with --payload shared, got {args.vehicles}")
+        tracking_file = getattr(args, "tracking_model", None)
+        if tracking_file is not None and not (
+            args.method == "dp" and args.dp_model == "closed-loop"
+        ):
+            raise ValueError("--tracking-model needs --method dp with --dp-model closed-loop")
+        identified = None
+        if tracking_file is not None:
+            from groundstation.planning.identify import load_model
+
+            identified = load_model(tracking_file)
         problem = SwingFreeProblem.reference_maneuver(args.distance_m, args.duration_s)
         error = args.cable_length_error
         model = LoadSwingModel.from_plant(
@@ -190,7 +208,7 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
     elif args.method in ("zv", "zvd"):
         result = plan_shaped(problem, model, ShaperKind(args.method))
     elif args.method == "dp" and args.dp_model == "closed-loop":
-        tracking = TrackingModel.from_plant(
+        tracking = identified or TrackingModel.from_plant(
             hummingbird, REFERENCE_SLUNG_LOAD, cable_length_error=error
         )
         result = plan_dp_closed_loop(problem, tracking)
@@ -235,6 +253,8 @@ def run_plan_swing_free(args: argparse.Namespace) -> int:
         summary["vehicles"] = args.vehicles
     if args.method == "dp":
         summary["dp_model"] = args.dp_model
+    if tracking_file is not None:
+        summary["tracking_model"] = str(tracking_file)
     if args.plot is not None:
         try:
             plot_flights(args.plot, logs, args.method)

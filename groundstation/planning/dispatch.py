@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from groundstation.planning.swing import PlanResult, SwingFreeProblem
+from groundstation.planning.swing import PlanResult, SwingFreeProblem, TrackingModel
 from sim_link.physics.params import Load, QuadrotorParams
 from vehicle.interface import PolynomialTrajectory, SampledTrajectory, Trajectory
 
@@ -25,9 +25,12 @@ def plan_trajectory(
     dp_model: str = "closed-loop",
     max_rollouts: int = 300,
     trajectory_id: str | None = None,
+    tracking: TrackingModel | None = None,
 ) -> PlanResult:
     """Plan rest-to-rest through the waypoints with ``method`` for a vehicle ``params`` with
-    ``load``. The trajectory ends at the last waypoint; the vehicle holds there."""
+    ``load``. The trajectory ends at the last waypoint; the vehicle holds there. ``tracking``:
+    the closed-loop DP's model of how the autopilot tracks (an identified one, see
+    ``identify``; default: the stand-in's gains)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if dp_model not in DP_MODELS:
@@ -49,9 +52,9 @@ def plan_trajectory(
         result = plan_shaped(problem, model, ShaperKind(method))
     elif method == "dp" and dp_model == "closed-loop":
         from groundstation.planning.dp import plan_dp_closed_loop
-        from groundstation.planning.swing import TrackingModel
 
-        result = plan_dp_closed_loop(problem, TrackingModel.from_plant(params, load))
+        closed_loop = tracking or TrackingModel.from_plant(params, load)
+        result = plan_dp_closed_loop(problem, closed_loop)
     elif method == "dp":
         from groundstation.planning.dp import plan_dp
         from groundstation.planning.swing import LoadSwingModel

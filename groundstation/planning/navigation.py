@@ -322,8 +322,10 @@ class SwingPredictor:
     """``TrackingModel`` per horizontal axis (north, east), zero-order hold at the sample
     period, over many candidate durations at once."""
 
-    def __init__(self, params: QuadrotorParams, load: SlungLoad) -> None:
-        self.model = TrackingModel.from_plant(params, load)
+    def __init__(
+        self, params: QuadrotorParams, load: SlungLoad, model: TrackingModel | None = None
+    ) -> None:
+        self.model = model or TrackingModel.from_plant(params, load)
         self.phi, self.gamma = self.model.discrete(SAMPLE_PERIOD_S)
         m, M = load.mass_kg, params.mass_kg
         self.omega_rad_s = math.sqrt((1.0 + m / M) * self.model.gravity_m_s2 / load.cable_length_m)
@@ -405,15 +407,17 @@ def plan_navigation(
     params: QuadrotorParams,
     load: SlungLoad,
     trajectory_id: str | None = None,
+    tracking: TrackingModel | None = None,
 ) -> NavigationPlan:
-    """Plan ``problem`` for one of the four cases (see the module docstring)."""
+    """Plan ``problem`` for one of the four cases (see the module docstring); ``tracking``
+    replaces the stand-in's tracking model (an identified one, see ``identify``)."""
     case = NavigationCase(case)
     if not isinstance(load, SlungLoad):
         raise ValueError("the mid-level planner carries a slung load; the mission has none")
     trajectory_id = trajectory_id or case.value
     geometry = analyse_segments(problem, load.cable_length_m)
     points = problem.points()
-    predictor = SwingPredictor(params, load)
+    predictor = SwingPredictor(params, load, tracking)
     if case is NavigationCase.SWING_FREE:
         from groundstation.planning.dispatch import plan_trajectory
 
@@ -426,6 +430,7 @@ def plan_navigation(
             load,
             dp_model="closed-loop",
             trajectory_id=trajectory_id,
+            tracking=tracking,
         )
         nan = math.nan
         segments = tuple(
@@ -685,8 +690,13 @@ def plan_mission(
     if not isinstance(load, SlungLoad):
         raise ValueError(f"{mission.source}: the mid-level planner needs plant.load = 'slung'")
     problem = problem_from_mission(mission, start_ned_m)
+    tracking = None
+    if mission.trajectory.tracking_model is not None:
+        from groundstation.planning.identify import load_model
+
+        tracking = load_model(mission.trajectory.tracking_model)
     return plan_navigation(
-        problem, case or mission.navigation.case, hummingbird, load, trajectory_id
+        problem, case or mission.navigation.case, hummingbird, load, trajectory_id, tracking
     )
 
 

@@ -63,8 +63,10 @@ def add_analyze_parsers(analyze_subparsers: Any) -> None:
     stability.set_defaults(handler=run_stability)
 
 
-def add_tune_parser(subparsers: Any) -> None:
-    """Register ``tune`` on a top-level subparsers object."""
+def add_tune_parser(subparsers: Any, controller_required: bool = True) -> argparse.ArgumentParser:
+    """Register ``tune`` on a top-level subparsers object; returns its parser, so a caller can
+    add modes beside the controller tuning (the ground station's ``--identify``), with
+    ``controller_required`` False and its own check."""
     tune = subparsers.add_parser(
         "tune",
         help="self-tune a baseline controller on step responses (seed section 3.3)",
@@ -74,7 +76,9 @@ def add_tune_parser(subparsers: Any) -> None:
             "hover after every axis. Prints the cost before and after and the tuned gains."
         ),
     )
-    tune.add_argument("--controller", choices=TUNABLE, required=True, help="controller to tune")
+    tune.add_argument(
+        "--controller", choices=TUNABLE, required=controller_required, help="controller to tune"
+    )
     tune.add_argument(
         "--axes",
         default=None,
@@ -89,6 +93,7 @@ def add_tune_parser(subparsers: Any) -> None:
         "--output", type=Path, metavar="GAINS.json", help="write the tuned gains here"
     )
     tune.set_defaults(handler=run_tune)
+    return tune
 
 
 def _fail(command: str, error: Exception, code: int) -> int:
