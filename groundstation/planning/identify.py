@@ -306,9 +306,8 @@ def with_known_reference(
         p, _, _ = sample_trajectory(trajectory, flight.t_s - t_start)
         return float(np.mean(np.sum((p + offset - recorded) ** 2, axis=1)))
 
-    candidates = np.arange(0.0, max(flight.t_s[-1] - trajectory.duration_s, 0.0) + 1e-9, 0.02)
-    if len(candidates) == 0:
-        raise IdentificationError(f"{flight.source}: the flight is shorter than the trajectory")
+    # The flight may end before the trajectory does (a recording cut short, a telemetry gap).
+    candidates = np.arange(0.0, flight.t_s[-1] * 0.9, 0.02)
     best = float(candidates[int(np.argmin([mismatch(c) for c in candidates]))])
     fine = np.arange(best - 0.02, best + 0.02, 0.001)
     best = float(fine[int(np.argmin([mismatch(c) for c in fine]))])
