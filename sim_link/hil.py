@@ -207,9 +207,7 @@ class HilInstance:
 
     def __init__(self, index: int, config: HilConfig, start_ned_m: Sequence[float]) -> None:
         self.index = index
-        # PX4 instance i connects to TCP 4560 + i and has system id i + 1: the LOAD message
-        # must come from that system id, also when the launcher picked a later instance slot.
-        self.system_id = max(config.hil_port_base - 4560, 0) + index + 1
+        self.system_id = index + 1
         self.config = config
         params = preset(config.preset)
         self.plant = Plant(params, config.make_load(), dt_s=config.dt_s)
