@@ -115,6 +115,13 @@ def airframe_parameters(
         ),
         Px4Parameter("MPC_MANTHR_MIN", 0.05, "as MPC_THR_MIN, for the modes with manual thrust"),
         Px4Parameter(
+            "MC_ROLL_P",
+            gains.attitude_p_roll,
+            "the attitude gain the built-in controller and the planners' tracking model use "
+            "(PX4's default is 4.0)",
+        ),
+        Px4Parameter("MC_PITCH_P", gains.attitude_p_pitch, "as MC_ROLL_P"),
+        Px4Parameter(
             "MC_ROLLRATE_P",
             round(gains.rate_p_roll_pitch * inertia_rp / roll_unit, 4),
             "the built-in controller's angular acceleration per rate error "
