@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import wait_tcp_accepts
 from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port
 
 pytestmark = pytest.mark.integration
@@ -120,7 +121,9 @@ def test_a_mission_flies_over_a_delayed_zenoh_link_without_a_failsafe(
     vehicle: VehicleProcess | None = None
     finished = False
     try:
-        time.sleep(1.0)  # the ground station listens before the relay connects upstream
+        # The relay connects upstream when the vehicle connects to it: the ground station must
+        # be listening by then (it takes a second or more to import and open its session).
+        wait_tcp_accepts(ground_port, timeout_s=60.0, process=station)
         relay = DelayRelay(ground_port, DELAY_S)
         vehicle = VehicleProcess(1, sim.ports.offboard_remote(0), f"tcp/127.0.0.1:{relay.port}")
         try:
