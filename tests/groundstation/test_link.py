@@ -7,26 +7,17 @@ import time
 import zenoh
 
 from groundstation.link import FleetLink, GroundZenohSettings
-from groundstation.processes import free_tcp_port
+from tests.helpers import free_tcp_port, wait_until
 from tests.vehicle.test_interface import make_status, make_telemetry
 from vehicle.interface import Keys
 from vehicle.zenoh_bridge import ZenohSettings
-
-
-def _wait(predicate, timeout_s: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def _publish_until(publish, predicate, timeout_s: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         publish()
-        if _wait(predicate, 0.1):
+        if wait_until(predicate, 0.1):
             return True
     return False
 
@@ -45,12 +36,12 @@ def test_a_vehicle_cannot_speak_for_another() -> None:
             lambda: peer.put(keys.telemetry(2), impostor.encode()), lambda: link.bad_messages >= 1
         )
         peer.put(keys.status(2), make_status(vehicle_id=3).encode())
-        assert _wait(lambda: link.bad_messages >= 2)
+        assert wait_until(lambda: link.bad_messages >= 2)
         assert link.latest(3) is None and link.status(3) is None
         # The same messages on their own keys count.
         peer.put(keys.telemetry(2), honest.encode())
         peer.put(keys.status(2), make_status(vehicle_id=2).encode())
-        assert _wait(lambda: link.latest(2) is not None and link.status(2) is not None)
+        assert wait_until(lambda: link.latest(2) is not None and link.status(2) is not None)
         assert link.latest(2).telemetry.vehicle_id == 2  # type: ignore[union-attr]
     finally:
         peer.close()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import socket
 import sys
 import time
 import urllib.request
@@ -25,6 +24,7 @@ from groundstation.viz.rerun_sink import (
     read_recording,
     verify_recording,
 )
+from tests.helpers import free_tcp_port, tcp_accepts, wait_until
 from vehicle.interface import Telemetry, VehicleMode
 
 T0_UNIX_S = 1_750_000_000.0
@@ -87,27 +87,6 @@ def plan(vehicle_id: int) -> np.ndarray:
 
 def to_ns(unix_s: float) -> int:
     return round(unix_s * 1e9)
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-def accepts(port: int) -> bool:
-    with socket.socket() as probe:
-        probe.settimeout(0.2)
-        return probe.connect_ex(("127.0.0.1", port)) == 0
-
-
-def wait_until(condition, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
 
 
 def processes_with(text: str) -> list[int]:
@@ -348,7 +327,7 @@ def test_per_record_cost_four_vehicles_at_100_hz(
             recording_path=path,
             viewer=viewer,
             vehicle_ids=vehicles,
-            web_port=free_port() if viewer is ViewerMode.SERVE else None,
+            web_port=free_tcp_port() if viewer is ViewerMode.SERVE else None,
         )
         caller_s = 0.0
         started = time.monotonic()
@@ -375,7 +354,7 @@ def test_per_record_cost_four_vehicles_at_100_hz(
 def test_serve_gives_a_url_and_closes_cleanly(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    web_port, grpc_port = free_port(), free_port()
+    web_port, grpc_port = free_tcp_port(), free_tcp_port()
     path = tmp_path / "served.rrd"
     with caplog.at_level(logging.WARNING, logger="groundstation.viz.rerun_sink"):
         sink = RerunSink(
@@ -392,14 +371,14 @@ def test_serve_gives_a_url_and_closes_cleanly(
             )
             with urllib.request.urlopen(sink.url, timeout=5) as page:
                 assert page.status == 200 and b"<html" in page.read().lower()
-            assert accepts(grpc_port)
+            assert tcp_accepts(grpc_port)
             for i in range(20):
                 sink.log_telemetry(sample(1, i))
             sink.flush()
         finally:
             sink.close()
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING], caplog.text
-    assert wait_until(lambda: not accepts(web_port) and not accepts(grpc_port), 5.0)
+    assert wait_until(lambda: not tcp_accepts(web_port) and not tcp_accepts(grpc_port), 5.0)
     assert processes_with(f"--web-viewer-port {web_port}") == []
     verify_recording(path)  # the file still gets everything
     contents = read_recording(path)

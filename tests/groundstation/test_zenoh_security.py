@@ -23,7 +23,6 @@ import zenoh
 
 from groundstation.cli import main as loadlift
 from groundstation.link import FleetLink, GroundZenohSettings
-from groundstation.processes import free_tcp_port
 from groundstation.security import (
     GROUNDSTATION_NAME,
     CertsConfig,
@@ -36,6 +35,7 @@ from groundstation.security import (
     write_credentials,
     write_private_key,
 )
+from tests.helpers import free_tcp_port
 from vehicle.interface import Command, CommandKind, CommandReply, Keys, Telemetry, VehicleMode
 from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
 

@@ -2,23 +2,18 @@
 ports unique to this test session, a pymavlink client on one of its links, and helpers to run
 MAVSDK (asyncio API) coroutines with timeouts (pytest-asyncio is not used).
 
-Every SimLink started here is ended at teardown whatever the test outcome: SIGINT, wait, then
-SIGKILL of its whole process group; teardown asserts it exited with code 0 after SIGINT and
-left no process behind.
+Every SimLink started here (``tests.helpers.SimLinkProcess``) is ended at teardown whatever the
+test outcome: SIGINT, wait, then SIGKILL of its whole process group; teardown asserts it
+exited with code 0 after SIGINT and left no process behind.
 """
 
 from __future__ import annotations
 
-import ast
 import asyncio
 import contextlib
-import ctypes
 import math
 import os
-import random
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -37,16 +32,12 @@ if str(REPO_ROOT) not in sys.path:
     # The tests import sim_link's constants; it is not necessarily installed in this venv.
     sys.path.insert(0, str(REPO_ROOT))
 
+from tests.helpers import SimLinkProcess  # noqa: E402
+
 # Our own MAVLink identity on the links (a GCS-like component that is neither MAVSDK's 245/190
 # nor QGC's 255/190).
 CLIENT_SYSTEM_ID = 250
 CLIENT_COMPONENT_ID = 191
-
-# Below Linux's ephemeral range (32768-60999) so a port we pick is not handed out to some
-# unrelated socket, and far from PX4 SITL's 13030-18580.
-_PORT_RANGE = (20000, 32000)
-_used_ports: set[int] = set()
-_port_lock = threading.Lock()
 
 
 def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
@@ -58,231 +49,6 @@ PX4_OFFBOARD = (6, 0)
 PX4_AUTO_TAKEOFF = (4, 2)
 PX4_AUTO_LOITER = (4, 3)
 PX4_AUTO_LAND = (4, 6)
-
-
-# --- ports -------------------------------------------------------------------------------------
-
-
-def _udp_port_free(port: int) -> bool:
-    for host in ("0.0.0.0", "127.0.0.1"):
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((host, port))
-        except OSError:
-            return False
-        finally:
-            sock.close()
-    return True
-
-
-def free_udp_port_block(count: int) -> int:
-    """A base port such that ``base .. base+count-1`` are free now and were never handed out
-    before in this session."""
-    rng = random.Random()
-    with _port_lock:
-        for _ in range(500):
-            base = rng.randrange(_PORT_RANGE[0], _PORT_RANGE[1] - count)
-            block = range(base, base + count)
-            if any(p in _used_ports for p in block):
-                continue
-            if all(_udp_port_free(p) for p in block):
-                _used_ports.update(block)
-                return base
-    raise RuntimeError(f"no block of {count} free UDP ports in {_PORT_RANGE}")
-
-
-@dataclass(frozen=True)
-class SimPorts:
-    """Ports of a SimLink run; instance i uses ``*_base + i`` (PX4 SITL's 14540+i convention,
-    shifted), and every GCS link sends to the one ``gcs_port``."""
-
-    offboard_remote_base: int  # the sim sends its offboard link here (MAVSDK listens)
-    offboard_local_base: int  # the sim's offboard socket
-    gcs_local_base: int  # the sim's ground-control socket
-    gcs_port: int  # the sim sends its ground-control link here
-
-    @classmethod
-    def allocate(cls, vehicles: int) -> SimPorts:
-        base = free_udp_port_block(3 * vehicles + 1)
-        return cls(base, base + vehicles, base + 2 * vehicles, base + 3 * vehicles)
-
-    def offboard_remote(self, instance: int = 0) -> int:
-        return self.offboard_remote_base + instance
-
-    def offboard_local(self, instance: int = 0) -> int:
-        return self.offboard_local_base + instance
-
-    def gcs_local(self, instance: int = 0) -> int:
-        return self.gcs_local_base + instance
-
-    def cli_args(self) -> list[str]:
-        return [
-            "--offboard-port-base",
-            str(self.offboard_remote_base),
-            "--local-port-base",
-            str(self.offboard_local_base),
-            "--gcs-local-port-base",
-            str(self.gcs_local_base),
-            "--gcs-port",
-            str(self.gcs_port),
-        ]
-
-
-# --- the SimLink process ---------------------------------------------------------------------
-
-
-class SimLinkProcess:
-    """``python -m sim_link`` in its own process group, with its stderr collected."""
-
-    START_PREFIX = "sim_link: "
-    STOP_PREFIX = "sim_link: stopped at"
-
-    def __init__(self, extra_args: Sequence[str] = (), vehicles: int = 1) -> None:
-        self.vehicles = vehicles
-        self.ports = SimPorts.allocate(vehicles)
-        self.args = [
-            sys.executable,
-            "-m",
-            "sim_link",
-            "--vehicles",
-            str(vehicles),
-            "--speed",
-            "1",
-            *self.ports.cli_args(),
-            *extra_args,
-        ]
-        self.stderr_lines: list[str] = []
-        self.stdout_lines: list[str] = []
-        self._cond = threading.Condition()
-        self.returncode: int | None = None
-        self.killed = False
-        self.leftover_processes: list[int] = []
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            self.args,
-            cwd=REPO_ROOT,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,  # own process group: nothing it starts can outlive it
-            preexec_fn=_terminate_with_parent,
-        )
-        self.pgid = self.proc.pid
-        self._readers = [
-            threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr_lines)),
-            threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout_lines)),
-        ]
-        for reader in self._readers:
-            reader.daemon = True
-            reader.start()
-
-    def _pump(self, stream: Any, sink: list[str]) -> None:
-        for line in stream:
-            with self._cond:
-                sink.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        with self._cond:
-            self._cond.notify_all()
-
-    @property
-    def stderr(self) -> str:
-        with self._cond:
-            return "\n".join(self.stderr_lines)
-
-    def wait_for_start(self, timeout_s: float = 60.0) -> str:
-        """Block until the "sim_link: N vehicle(s) ..." line; fail if the process dies first."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                for line in self.stderr_lines:
-                    if line.startswith(self.START_PREFIX) and "vehicle(s)" in line:
-                        return line
-                if self.proc.poll() is not None:
-                    raise AssertionError(
-                        f"sim_link exited with {self.proc.returncode} before starting:\n"
-                        + "\n".join(self.stderr_lines)
-                    )
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise AssertionError(
-                        f"sim_link did not start within {timeout_s} s:\n"
-                        + "\n".join(self.stderr_lines)
-                    )
-                self._cond.wait(min(remaining, 0.2))
-
-    def running(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout_s: float = 15.0) -> int:
-        """SIGINT, wait, then SIGKILL the process group. Returns the exit code (idempotent)."""
-        if self.returncode is not None:
-            return self.returncode
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.killed = True
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(self.pgid, signal.SIGKILL)
-                self.proc.wait(10)
-        self.returncode = self.proc.returncode
-        # Anything left in its process group outlived it: record and kill it.
-        self.leftover_processes = _process_group_members(self.pgid)
-        if self.leftover_processes:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.pgid, signal.SIGKILL)
-        for reader in self._readers:
-            reader.join(5)
-        return self.returncode
-
-    def assert_clean_exit(self) -> None:
-        rc = self.stop()
-        assert not self.killed, f"sim_link ignored SIGINT and was killed:\n{self.stderr}"
-        assert rc == 0, f"sim_link exited with {rc} after SIGINT:\n{self.stderr}"
-        assert not self.leftover_processes, (
-            f"sim_link left processes behind: {self.leftover_processes}"
-        )
-
-    def final_stats(self) -> dict[str, Any]:
-        """The stats dict printed at SIGINT ("sim_link: stopped at t=... s; {...}")."""
-        self.stop()
-        for line in self.stderr_lines:
-            if line.startswith(self.STOP_PREFIX):
-                return ast.literal_eval(line.split("; ", 1)[1])
-        raise AssertionError(f"no stats line on stderr:\n{self.stderr}")
-
-
-try:  # resolved here, not in the forked child (no dlopen between fork and exec)
-    _prctl = ctypes.CDLL(None, use_errno=True).prctl
-except (AttributeError, OSError):  # not Linux
-    _prctl = None
-_PR_SET_PDEATHSIG = 1
-
-
-def _terminate_with_parent() -> None:
-    """In the child before exec: get SIGTERM (a clean stop for sim_link) if pytest dies."""
-    if _prctl is not None:
-        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
-
-
-def _process_group_members(pgid: int) -> list[int]:
-    members = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        # pid (comm) state ppid pgrp ...; comm may contain spaces, so split after ")".
-        fields_after = stat.rsplit(")", 1)[1].split()
-        if len(fields_after) > 2 and int(fields_after[2]) == pgid and fields_after[0] != "Z":
-            members.append(int(entry.name))
-    return members
 
 
 @pytest.fixture
@@ -450,6 +216,103 @@ class MavClient:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise AssertionError(f"no matching {kind} within {timeout_s} s")
+                self._cond.wait(remaining)
+
+    def wait_count(
+        self,
+        kind: str,
+        count: int,
+        pred: Callable[[Any], bool] | None = None,
+        timeout_s: float = 5.0,
+        since: float | None = None,
+    ) -> list[Received]:
+        """The ``kind`` messages (matching ``pred``) since ``since`` (default: now) once there
+        are at least ``count`` of them. Raises AssertionError on timeout."""
+        since = time.monotonic() if since is None else since
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                got = [
+                    r
+                    for r in self.history
+                    if r.t >= since and r.msg.get_type() == kind and (pred is None or pred(r.msg))
+                ]
+                if len(got) >= count:
+                    return got
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"{len(got)} of {count} {kind} within {timeout_s} s")
+                self._cond.wait(remaining)
+
+    def round_trip(self, timeout_s: float = 2.0) -> float:
+        """REQUEST_MESSAGE(AUTOPILOT_VERSION) and wait for its ACK: the sim handles a link's
+        datagrams in order, so whatever was sent on this link before has been handled (and
+        its answers sent) by then. Returns the time the ACK arrived."""
+        t = self.send(
+            mavlink.MAVLink_command_long_message(
+                1,
+                1,
+                mavlink.MAV_CMD_REQUEST_MESSAGE,
+                0,
+                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                *[math.nan] * 6,
+            )
+        )
+        return self.wait(
+            "COMMAND_ACK",
+            lambda m: m.command == mavlink.MAV_CMD_REQUEST_MESSAGE,
+            timeout_s=timeout_s,
+            since=t,
+        ).t
+
+    def wait_sim_clock(self, since: float, seconds: float, timeout_s: float = 5.0) -> None:
+        """Wait until the sim's own clock (``time_boot_ms`` of what it streams) is ``seconds``
+        past where it stood at ``since``, taken from the first sample that arrived at or after
+        it (so at least the clock of whatever arrived just before ``since``). For the sim's
+        rate limits, which run on its clock, not ours."""
+        first = self.wait_msg(
+            "LOCAL_POSITION_NED",
+            lambda m: m.get_srcComponent() == 1,
+            timeout_s=timeout_s,
+            since=since,
+        )
+        due_ms = first.time_boot_ms + seconds * 1000.0
+        self.wait(
+            "LOCAL_POSITION_NED",
+            lambda m: m.get_srcComponent() == 1 and m.time_boot_ms >= due_ms,
+            timeout_s=timeout_s + seconds,
+            since=since,
+        )
+
+    def wait_settled(
+        self,
+        since: float,
+        samples: int = 5,
+        speed_m_s: float = 0.05,
+        timeout_s: float = 10.0,
+        system_id: int = 1,
+    ) -> Received:
+        """The LOCAL_POSITION_NED that ends the first run of ``samples`` consecutive ones since
+        ``since``, all slower than ``speed_m_s``: the vehicle has come to rest."""
+        deadline = time.monotonic() + timeout_s
+        start_index = 0
+        run = 0
+        with self._cond:
+            while True:
+                for index in range(start_index, len(self.history)):
+                    r = self.history[index]
+                    m = r.msg
+                    if r.t < since or m.get_type() != "LOCAL_POSITION_NED":
+                        continue
+                    if m.get_srcSystem() != system_id or m.get_srcComponent() != 1:
+                        continue
+                    run = run + 1 if math.hypot(m.vx, m.vy, m.vz) < speed_m_s else 0
+                    if run >= samples:
+                        return r
+                start_index = len(self.history)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"not at rest ({speed_m_s} m/s) within {timeout_s} s")
                 self._cond.wait(remaining)
 
     def wait_msg(self, kind: str, pred: Callable[[Any], bool] | None = None, **kw: Any) -> Any:

@@ -16,8 +16,7 @@ from groundstation.consensus.leader import VirtualLeader
 from groundstation.consensus.metrics import min_separation, sync_errors
 from groundstation.consensus.runner import with_hold
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.integration.conftest import SimLinkProcess
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
 from vehicle.interface import (
     Command,
     CommandKind,

@@ -18,7 +18,7 @@ import pytest
 
 from groundstation.fault_run import PlantLog
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import VehicleProcess, free_tcp_port, wait_until
 from vehicle.interface import Command, CommandKind, Keys, SampledTrajectory, VehicleMode
 
 pytestmark = [pytest.mark.integration]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.vehicle_stack import wait_until
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]

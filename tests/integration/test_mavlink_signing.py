@@ -15,8 +15,8 @@ import pytest
 
 from groundstation.link import FleetLink, GroundZenohSettings
 from sim_link.signing import SignatureCheck, Verdict, signing_timestamp
+from tests.helpers import VehicleProcess, free_tcp_port, wait_until
 from tests.integration.conftest import MavClient, SimLinkProcess
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port, wait_until
 from vehicle.interface import Command, CommandKind, Keys, VehicleMode
 
 pytestmark = pytest.mark.integration

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.helpers import wait_until
 from tests.integration.test_launcher import ROOT, loadlift_processes, marked_env
-from tests.integration.vehicle_stack import wait_until
 
 pytestmark = [pytest.mark.integration]
 

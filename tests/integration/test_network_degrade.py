@@ -31,9 +31,9 @@ import numpy as np
 import pytest
 
 from groundstation.fault_run import Observer, PlantLog, recording_check
+from tests.helpers import VehicleProcess, free_tcp_port, wait_until
 from tests.integration.test_failsafes import LONG_MISSION
 from tests.integration.test_network_cut import ground_host  # noqa: F401 (a fixture)
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port, wait_until
 from vehicle.interface import Keys
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

@@ -20,7 +20,7 @@ import pytest
 
 from groundstation.learning.cli_learn import _learn_lspi
 from groundstation.learning.online import VEHICLE_ID, OnlineStack
-from tests.integration.vehicle_stack import wait_until
+from tests.helpers import wait_until
 from vehicle.interface import (
     MAGIC,
     SCHEMA_VERSION,

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.conftest import free_udp_port_block
+from tests.helpers import free_udp_port_block
 
 pytestmark = pytest.mark.integration
 

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.integration.conftest import SimLinkProcess
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
 from vehicle.interface import (
     MAGIC,
     SCHEMA_VERSION,

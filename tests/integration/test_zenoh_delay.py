@@ -24,8 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import wait_tcp_accepts
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port
+from tests.helpers import VehicleProcess, free_tcp_port, wait_tcp_accepts
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]

@@ -23,6 +23,7 @@ from sim_link.mavlink_endpoint import COG_ESTIMATE_NAME, Home, VehicleEndpoint
 from sim_link.physics import REFERENCE_SLUNG_LOAD, hummingbird
 from sim_link.physics import dynamics as dyn
 from sim_link.world import WorldConfig
+from tests.helpers import free_udp_port_block
 
 KINDS = [k.value for k in ControllerKind]
 
@@ -197,9 +198,9 @@ def test_world_config_and_cli_select_the_controller(tmp_path) -> None:
     assert config.controller == ControllerKind.CASCADE and config.gains.position_p_xy == 1.5
 
 
-def _free_udp_socket() -> socket.socket:
+def _udp_socket(port: int) -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
+    sock.bind(("127.0.0.1", port))
     sock.settimeout(0.0)
     return sock
 
@@ -209,11 +210,9 @@ def test_cog_estimate_is_published_over_mavlink(controller: str) -> None:
     """DEBUG_VECT "COG_EST" from the autopilot component at 10 Hz, adaptive-fl only."""
     vehicle = hovering(controller, cog_offset_m=(0.02, 0.0, 0.0))
     vehicle.set_setpoint(position_setpoint(0.0, 0.0, -1.5))
-    offboard, gcs = _free_udp_socket(), _free_udp_socket()
-    local_a, local_b = _free_udp_socket(), _free_udp_socket()
-    ports = [s.getsockname()[1] for s in (offboard, gcs, local_a, local_b)]
-    local_a.close()
-    local_b.close()
+    base = free_udp_port_block(4)
+    ports = [base, base + 1, base + 2, base + 3]  # offboard, gcs (ours); the endpoint's two
+    offboard, gcs = _udp_socket(ports[0]), _udp_socket(ports[1])
     endpoint = VehicleEndpoint(
         0,
         Px4Autopilot(vehicle),

@@ -2,162 +2,50 @@
 real MAVSDK: a full flight with the load message, discovery failure, and a link loss followed
 by MAVSDK's reconnection (offboard must not resume by itself).
 
-Every sim_link started here is ended at teardown: SIGINT, wait, then SIGKILL of its process
-group. pytest-asyncio is not used: each test runs its scenario with ``asyncio.run``.
+Every sim_link started here (``tests.helpers.SimLinkProcess``) is ended at teardown: SIGINT,
+wait, then SIGKILL of its process group. pytest-asyncio is not used: each test runs its
+scenario with ``asyncio.run``.
 """
 
 from __future__ import annotations
 
-import ast
 import asyncio
-import contextlib
 import math
-import os
-import random
-import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Coroutine, Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 CABLE_LENGTH_M = 0.6  # sim_link's default slung load (docs/conventions.md reference scenario)
 HOVER_ALTITUDE_M = 1.5
 TARGET_NED_M = (1.0, 0.0, -HOVER_ALTITUDE_M)
 
 pytest.importorskip("mavsdk")
 
+from tests.helpers import (  # noqa: E402
+    SimLinkProcess,
+    SimPorts,
+    free_udp_port_block,
+    udp_port_free,
+    wait_until_async,
+)
 from vehicle import autopilot as ap  # noqa: E402
 from vehicle.autopilot import AutopilotError, AutopilotLink  # noqa: E402
 
 # --- helpers -----------------------------------------------------------------------------------
 
 
-def _udp_free(port: int) -> bool:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.bind(("0.0.0.0", port))
-    except OSError:
-        return False
-    finally:
-        sock.close()
-    return True
-
-
-def free_port_block(count: int) -> int:
-    """A base port with ``count`` consecutive free UDP ports, below the ephemeral range."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 32000 - count)
-        if all(_udp_free(p) for p in range(base, base + count)):
-            return base
-    raise RuntimeError("no free block of UDP ports in 20000-32000")
-
-
-class SimLink:
-    """``python -m sim_link`` (one vehicle) in its own process group."""
-
-    START_LINE = "sim_link: 1 vehicle(s)"
-    STOP_PREFIX = "sim_link: stopped at"
-
-    def __init__(self, base_port: int, *extra_args: str) -> None:
-        self.mavsdk_port = base_port  # the sim sends its offboard link here
-        args = [
-            sys.executable,
-            "-m",
-            "sim_link",
-            "--offboard-port-base",
-            str(base_port),
-            "--local-port-base",
-            str(base_port + 1),
-            "--gcs-local-port-base",
-            str(base_port + 2),
-            "--gcs-port",
-            str(base_port + 3),
-            *extra_args,
-        ]
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        self.proc = subprocess.Popen(
-            args,
-            cwd=REPO_ROOT,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        self._reader = threading.Thread(target=self._pump, daemon=True)
-        self._reader.start()
-
-    def _pump(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-
-    @property
-    def stderr(self) -> str:
-        with self._cond:
-            return "\n".join(self.lines)
-
-    def wait_started(self, timeout_s: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not any(line.startswith(self.START_LINE) for line in self.lines):
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"sim_link exited early:\n{self.stderr}")
-                if time.monotonic() > deadline:
-                    raise AssertionError(f"sim_link did not start:\n{self.stderr}")
-                self._cond.wait(0.2)
-
-    def kill(self) -> None:
-        """Abrupt end, as a crash or a pulled cable."""
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(10)
-
-    def stop(self) -> int:
-        """SIGINT, wait, SIGKILL the process group as a fallback; idempotent."""
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(self.proc.pid, signal.SIGKILL)  # anything left in its group
-        self._reader.join(5)
-        if self.proc.stderr is not None:
-            self.proc.stderr.close()
-        return self.proc.returncode
-
-    def final_stats(self) -> dict[str, Any]:
-        self.stop()
-        for line in self.lines:
-            if line.startswith(self.STOP_PREFIX):
-                return ast.literal_eval(line.split("; ", 1)[1])
-        raise AssertionError(f"no stats line:\n{self.stderr}")
-
-
 @pytest.fixture
-def sims() -> Iterator[Callable[..., SimLink]]:
-    """``start(base_port, *sim_link_args)`` -> a started SimLink; all are stopped at teardown."""
-    started: list[SimLink] = []
+def sims() -> Iterator[Callable[..., SimLinkProcess]]:
+    """``start(ports, *sim_link_args)`` -> a started one-vehicle SimLinkProcess on ``ports``
+    (the same ports again for a restart); all are stopped at teardown."""
+    started: list[SimLinkProcess] = []
 
-    def start(base_port: int, *extra_args: str) -> SimLink:
-        sim = SimLink(base_port, *extra_args)
+    def start(ports: SimPorts, *extra_args: str) -> SimLinkProcess:
+        sim = SimLinkProcess(extra_args, ports=ports)
         started.append(sim)
-        sim.wait_started()
+        sim.wait_for_start()
         return sim
 
     yield start
@@ -176,16 +64,6 @@ def url(port: int) -> str:
     return f"udpin://127.0.0.1:{port}"
 
 
-async def wait_until(pred: Callable[[], bool], timeout_s: float, what: str) -> float:
-    """Poll ``pred`` every 20 ms; returns the time it took, fails after ``timeout_s``."""
-    start = time.monotonic()
-    while not pred():
-        if time.monotonic() - start > timeout_s:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(0.02)
-    return time.monotonic() - start
-
-
 def distance(a: tuple[float, ...], b: tuple[float, ...]) -> float:
     return math.dist(a, b)
 
@@ -197,7 +75,7 @@ async def take_off(link: AutopilotLink, *, check_refusals: bool = False) -> None
             await link.takeoff(HOVER_ALTITUDE_M)  # disarmed
     await link.arm()
     await link.takeoff(HOVER_ALTITUDE_M)
-    await wait_until(
+    await wait_until_async(
         lambda: (
             link.state.flight_mode_name == "HOLD"
             and abs(link.state.position_ned_m[2] + HOVER_ALTITUDE_M) < 0.1
@@ -261,11 +139,13 @@ def test_load_message_contract_matches_sim_link() -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(150)
-def test_flight_with_load(sims: Callable[[int], SimLink]) -> None:
-    sim = sims(free_port_block(4))
+def test_flight_with_load(sims: Callable[..., SimLinkProcess]) -> None:
+    sim = sims(SimPorts.allocate(1))
 
     async def scenario() -> dict[str, Any]:
-        async with AutopilotLink(url(sim.mavsdk_port), discovery_timeout_s=20.0) as link:
+        async with AutopilotLink(
+            url(sim.ports.offboard_remote()), discovery_timeout_s=20.0
+        ) as link:
             assert link.state.connected
             await take_off(link, check_refusals=True)
             with pytest.raises(AutopilotError, match="disarm rejected by the autopilot: COMMAND_"):
@@ -298,11 +178,11 @@ def test_flight_with_load(sims: Callable[[int], SimLink]) -> None:
 
             await link.stop_offboard()
             assert not link.offboard_active
-            await wait_until(lambda: link.state.flight_mode_name == "HOLD", 3.0, "HOLD")
+            await wait_until_async(lambda: link.state.flight_mode_name == "HOLD", 3.0, "HOLD")
             # Outside OFFBOARD a setpoint only keeps the signal alive; it must be accepted.
             await link.send_attitude_setpoint(0.0, 0.0, 0.0, 0.5)
             await link.land()
-            await wait_until(lambda: not link.state.armed, 25.0, "disarm after landing")
+            await wait_until_async(lambda: not link.state.armed, 25.0, "disarm after landing")
             assert not link.state.in_air
             assert link.state.position_ned_m[2] > -0.1
             return {"streaming_s": streaming_s, "messages": link.state.messages_received}
@@ -319,7 +199,7 @@ def test_flight_with_load(sims: Callable[[int], SimLink]) -> None:
 @pytest.mark.integration
 @pytest.mark.timeout(60)
 def test_no_autopilot_raises_within_discovery_timeout() -> None:
-    port = free_port_block(1)
+    port = free_udp_port_block(1)
     timeout_s = 1.5
 
     async def scenario() -> tuple[float, str]:
@@ -334,19 +214,21 @@ def test_no_autopilot_raises_within_discovery_timeout() -> None:
     assert url(port) in message
     assert "no autopilot" in message
     # MAVSDK let go of the port.
-    assert _udp_free(port)
+    assert udp_port_free(port)
 
 
 @pytest.mark.integration
 @pytest.mark.timeout(180)
 def test_link_loss_and_reconnect_without_resuming_offboard(
-    sims: Callable[[int], SimLink],
+    sims: Callable[..., SimLinkProcess],
 ) -> None:
-    base = free_port_block(4)
-    first = sims(base)
+    ports = SimPorts.allocate(1)
+    first = sims(ports)
 
     async def scenario() -> dict[str, Any]:
-        async with AutopilotLink(url(first.mavsdk_port), discovery_timeout_s=20.0) as link:
+        async with AutopilotLink(
+            url(first.ports.offboard_remote()), discovery_timeout_s=20.0
+        ) as link:
             await take_off(link)
             await link.start_offboard(link.state.position_ned_m, 0.0)
             refused: list[str] = []
@@ -363,12 +245,14 @@ def test_link_loss_and_reconnect_without_resuming_offboard(
                     await asyncio.sleep(0.02)
 
             loop_task = asyncio.create_task(offboard_loop())
-            await wait_until(lambda: link.state.flight_mode_name == "OFFBOARD", 3.0, "OFFBOARD")
+            await wait_until_async(
+                lambda: link.state.flight_mode_name == "OFFBOARD", 3.0, "OFFBOARD"
+            )
             await asyncio.sleep(1.0)
 
             killed_at = time.monotonic()
             await asyncio.to_thread(first.kill)
-            await wait_until(
+            await wait_until_async(
                 lambda: not link.state.connected, 6.0, "state.connected to become False"
             )
             lost_after_s = time.monotonic() - killed_at
@@ -378,11 +262,11 @@ def test_link_loss_and_reconnect_without_resuming_offboard(
             with pytest.raises(AutopilotError, match="no link"):
                 await link.send_trajectory_setpoint((0, 0, -1), (0, 0, 0), (0, 0, 0), 0.0)
 
-            second = await asyncio.to_thread(sims, base)  # same ports
+            second = await asyncio.to_thread(sims, ports)  # same ports
             assert await link.wait_connected(15.0)
             reconnected_at = time.monotonic()
             # Telemetry flows again from the new (landed, disarmed) vehicle; no offboard.
-            await wait_until(
+            await wait_until_async(
                 lambda: (
                     link.state.position_received_monotonic_s > reconnected_at
                     and link.state.flight_mode_name != "OFFBOARD"
@@ -410,15 +294,15 @@ def test_link_loss_and_reconnect_without_resuming_offboard(
 
 @pytest.mark.integration
 @pytest.mark.timeout(120)
-def test_link_latency_is_measured_with_timesync(sims: Callable[..., SimLink]) -> None:
+def test_link_latency_is_measured_with_timesync(sims: Callable[..., SimLinkProcess]) -> None:
     """Half the TIMESYNC round trip: ~0 on loopback, the injected 40 ms with a link fault that
     delays every datagram of the offboard link both ways (sim_link's clock, not ours)."""
-    clean = sims(free_port_block(4))
-    slow = sims(free_port_block(4), "--fault", "link:vehicle=1,latency_ms=40")
+    clean = sims(SimPorts.allocate(1))
+    slow = sims(SimPorts.allocate(1), "--fault", "link:vehicle=1,latency_ms=40")
 
-    async def measure(sim: SimLink) -> tuple[float, int]:
+    async def measure(sim: SimLinkProcess) -> tuple[float, int]:
         async with AutopilotLink(
-            f"udpin://0.0.0.0:{sim.mavsdk_port}", discovery_timeout_s=60.0
+            f"udpin://0.0.0.0:{sim.ports.offboard_remote()}", discovery_timeout_s=60.0
         ) as link:
             deadline = time.monotonic() + 15.0
             while link.latency.answered < 10 and time.monotonic() < deadline:
