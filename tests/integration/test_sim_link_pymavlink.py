@@ -15,6 +15,8 @@ import time
 
 import pytest
 
+from tests.helpers import wait_until
+
 pytestmark = pytest.mark.integration
 
 PX4_MODES = {
@@ -39,6 +41,7 @@ def _from_autopilot(system_id: int = 1):
 
 def _rate_hz(client, kind: str, window_s: float, system_id: int = 1) -> float:
     t0 = client.now()
+    # A rate is a count over a window of time: nothing to await but the window's end.
     time.sleep(window_s)
     got = client.select(kind, _from_autopilot(system_id), since=t0, until=t0 + window_s)
     if len(got) < 2:
@@ -69,8 +72,7 @@ def _take_off(gcs, mav, altitude_m: float = 1.5) -> tuple[float, float, float]:
 def test_heartbeat_identifies_a_px4_quadrotor(sim, gcs, mav) -> None:
     mavlink = mav.dialect
     t0 = gcs.now()
-    time.sleep(3.2)
-    beats = gcs.select("HEARTBEAT", _from_autopilot(1), since=t0)
+    beats = gcs.wait_count("HEARTBEAT", 4, _from_autopilot(1), timeout_s=6.0, since=t0)
     assert len(beats) >= 3
     periods = [b.t - a.t for a, b in itertools.pairwise(beats)]
     assert all(0.8 < p < 1.2 for p in periods), periods  # 1 Hz, like PX4
@@ -105,7 +107,9 @@ def test_two_vehicles_have_their_own_system_ids_and_ports(sim, mav, mav_client_f
     offboard = [
         mav_client_factory(ports.offboard_remote(i), ports.offboard_local(i)) for i in (0, 1)
     ]
-    time.sleep(2.2)
+    for i in (0, 1):  # a heartbeat of each vehicle on each link it should reach
+        gcs.wait("HEARTBEAT", _from_autopilot(i + 1), timeout_s=5.0, since=-math.inf)
+        offboard[i].wait("HEARTBEAT", _from_autopilot(i + 1), timeout_s=5.0, since=-math.inf)
     # Both ground-control links send to the one GCS port, each from its own socket.
     for i in (0, 1):
         beats = gcs.select("HEARTBEAT", _from_autopilot(i + 1))
@@ -175,8 +179,10 @@ def test_every_command_long_is_acknowledged(sim, gcs, mav, mav_client_factory) -
     t = gcs.now()
     for command in burst:
         gcs.send(mavlink.MAVLink_command_long_message(1, 1, command, 0, *[math.nan] * 7))
-    time.sleep(0.5)
-    acked = [r.msg.command for r in gcs.select("COMMAND_ACK", since=t)]
+    gcs.wait_count("COMMAND_ACK", len(burst), lambda m: m.command in burst, since=t)
+    gcs.round_trip()  # a second ACK of any of them would have arrived by now
+    request = mavlink.MAV_CMD_REQUEST_MESSAGE  # round_trip's own
+    acked = [r.msg.command for r in gcs.select("COMMAND_ACK", since=t) if r.msg.command != request]
     assert sorted(acked) == sorted(burst)
 
     # SET_MESSAGE_INTERVAL applies to the link it came on, as in PX4.
@@ -204,7 +210,8 @@ def test_parameters_read_set_and_list(sim, gcs, mav) -> None:
 
     t = gcs.now()
     gcs.send(mavlink.MAVLink_param_request_list_message(1, 1))
-    time.sleep(1.0)
+    listed_count = gcs.wait_msg("PARAM_VALUE", since=t, timeout_s=2.0).param_count
+    gcs.wait_count("PARAM_VALUE", listed_count, since=t, timeout_s=5.0)
     values = gcs.select("PARAM_VALUE", since=t)
     assert values
     count = values[0].msg.param_count
@@ -241,10 +248,10 @@ def test_parameters_read_set_and_list(sim, gcs, mav) -> None:
     for name, value in (("NO_SUCH_PARAM", 1.0), ("MIS_TAKEOFF_ALT", math.nan)):
         t = gcs.now()
         gcs.send(mavlink.MAVLink_param_set_message(1, 1, name.encode(), value, real32))
-        gcs.wait_statustext("Param set rejected", since=t)
-        time.sleep(0.3)
+        warned = gcs.wait("STATUSTEXT", lambda m: "Param set rejected" in m.text, 3.0, since=t)
+        gcs.round_trip()  # an echo of the set would have arrived before this answer
         assert not gcs.select("PARAM_VALUE", lambda m, n=name: m.param_id == n, since=t)
-        time.sleep(1.0)  # the sim rate-limits its warnings to one a second per kind
+        gcs.wait_sim_clock(warned.t, 1.0)  # the sim sends one warning a second per kind
     t = gcs.now()
     gcs.send(mavlink.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
     assert gcs.wait_msg("PARAM_VALUE", since=t).param_value == pytest.approx(3.25)
@@ -300,9 +307,10 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
 
     hold = _take_off(gcs, mav, 1.5)
     streamer = gcs.stream(lambda: mav.position_target(*hold), 20.0)
-    time.sleep(0.2)
+    assert wait_until(lambda: streamer.count >= 3, 2.0)
     assert gcs.set_mode(*mav.OFFBOARD).result == ok
-    time.sleep(1.5)
+    in_offboard = gcs.wait_mode(mav.OFFBOARD, 3.0)
+    gcs.wait_settled(in_offboard.t)
     hold = gcs.position()  # settled in offboard
     t_garbage = gcs.now()
 
@@ -373,13 +381,13 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
     ]
     for message, reason, _ in bad_setpoints:
         t = offboard.send(message)
-        text = gcs.wait_statustext(reason, timeout_s=2.0, since=t)
-        assert "rejected" in text.text.lower(), text.text
-        time.sleep(1.05)  # the sim sends at most one such warning per second
+        text = gcs.wait("STATUSTEXT", lambda m, r=reason: r in m.text, timeout_s=2.0, since=t)
+        assert "rejected" in text.msg.text.lower(), text.msg.text
+        gcs.wait_sim_clock(text.t, 1.0)  # the sim sends at most one such warning per second
     flood = 200  # and a burst of the NaN one
     for _ in range(flood):
         offboard.send(bad_setpoints[0][0])
-    time.sleep(0.3)
+    offboard.round_trip()  # the flood has been handled
 
     # Unknown-message garbage from a stranger must not redirect the offboard link.
     stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -388,9 +396,10 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
     try:
         unknown_id = bytes([0xFD, 5, 0, 0, 0, 99, 99, 0xEF, 0xCD, 0xAB, 1, 2, 3, 4, 5, 0, 0])
         stranger.sendto(unknown_id, ("127.0.0.1", sim.ports.offboard_local(0)))
-        t = offboard.now()
-        time.sleep(0.5)
-        assert offboard.select("ATTITUDE", since=t), "offboard link stopped after a stranger"
+        t = offboard.round_trip()  # the stranger's datagram, sent first, has been handled
+        assert wait_until(lambda: offboard.select("ATTITUDE", since=t), 0.5), (
+            "offboard link stopped after a stranger"
+        )
         with pytest.raises(TimeoutError):
             stranger.recvfrom(65535)
     finally:
@@ -443,5 +452,7 @@ def test_timesync_requests_are_answered_like_px4(sim, gcs, mav) -> None:
         assert abs(reply.tc1 / 1e9 - time.time()) < 5.0  # its clock, in ns
     t = gcs.now()
     gcs.send(mavlink.MAVLink_timesync_message(5, 42))
-    time.sleep(0.5)
+    # A request sent after it is answered after it: an answer to the answer would be in first.
+    gcs.send(mavlink.MAVLink_timesync_message(0, 777))
+    gcs.wait_msg("TIMESYNC", lambda m: m.ts1 == 777, since=t, timeout_s=2.0)
     assert not gcs.select("TIMESYNC", lambda m: m.ts1 == 42, since=t)
