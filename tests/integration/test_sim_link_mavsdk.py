@@ -29,6 +29,7 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from sim_link.mavlink_endpoint import LOAD_COMPONENT_ID, LOAD_FIELDS
+from tests.helpers import wait_until_async
 
 pytestmark = pytest.mark.integration
 
@@ -58,6 +59,20 @@ async def _takeoff(aio, action, tel, altitude_m: float) -> None:
         ),
         10,
     )
+
+
+def _at_rest(samples: int = 25, speed_m_s: float = 0.05):
+    """A predicate for position/velocity samples: true at the end of ``samples`` consecutive
+    ones slower than ``speed_m_s`` (0.5 s at MAVSDK's 50 Hz)."""
+    run = 0
+
+    def pred(pv) -> bool:
+        nonlocal run
+        v = pv.velocity
+        run = run + 1 if math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < speed_m_s else 0
+        return run >= samples
+
+    return pred
 
 
 async def _position(tel):
@@ -101,8 +116,8 @@ def test_connect_health_takeoff(sim, aio) -> None:
             await aio.first_matching(
                 tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 15
             )
-            # Settle in HOLD, then read the altitude above the take-off point.
-            await asyncio.sleep(1.5)
+            # At rest in HOLD, then read the altitude above the take-off point.
+            await aio.first_matching(tel.subscribe_position_velocity_ned(), _at_rest(), 10)
             samples = await aio.collect(tel.subscribe_position_velocity_ned(), 0.5)
             recorder.cancel()
             return {
@@ -172,6 +187,45 @@ class _Recorder:
     def last_pv(self):
         return self.pv[-1][1]
 
+    async def at_rest(
+        self,
+        timeout_s: float,
+        samples: int = 25,
+        speed_m_s: float = 0.05,
+        moved_from: tuple[float, float, float] | None = None,
+        moved_m: float = 0.0,
+    ) -> float:
+        """Wait for ``samples`` consecutive position/velocity samples slower than
+        ``speed_m_s`` that arrived from now on (and, with ``moved_from``, after one at least
+        ``moved_m`` from it: the move has happened). Returns the time of the last one."""
+        since, seen, run, moved = time.monotonic(), 0, 0, moved_from is None
+        deadline = since + timeout_s
+        while time.monotonic() < deadline:
+            fresh = [(t, pv) for t, pv in self.pv[seen:] if t >= since]
+            seen = len(self.pv)
+            for t, pv in fresh:
+                p, v = pv.position, pv.velocity
+                if moved_from is not None and not moved:
+                    moved = math.dist((p.north_m, p.east_m, p.down_m), moved_from) >= moved_m
+                slow = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < speed_m_s
+                run = run + 1 if moved and slow else 0
+                if run >= samples:
+                    return t
+            await asyncio.sleep(0.02)
+        raise AssertionError(f"not at rest within {timeout_s} s")
+
+    async def until(self, pred, timeout_s: float) -> float:
+        """Wait for a position/velocity sample from now on that ``pred`` accepts; its time."""
+        since, seen = time.monotonic(), 0
+        deadline = since + timeout_s
+        while time.monotonic() < deadline:
+            for t, pv in self.pv[seen:]:
+                if t >= since and pred(pv):
+                    return t
+            seen = len(self.pv)
+            await asyncio.sleep(0.02)
+        raise AssertionError(f"no matching position/velocity sample within {timeout_s} s")
+
     def stop(self) -> None:
         for task in self._tasks:
             task.cancel()
@@ -197,22 +251,35 @@ def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
             )
             target = (here.north_m + 2.0, here.east_m, -1.5)
             await off.set_position_ned(PositionNedYaw(*target, 0.0))
-            await asyncio.sleep(7.0)
+            start = (here.north_m, here.east_m, -1.5)
+            await rec.at_rest(10.0, moved_from=start, moved_m=1.0)
             p = rec.last_pv().position
             out["position_error"] = math.dist((p.north_m, p.east_m, p.down_m), target)
 
             # Velocity: 1 m/s east for 2 s.
             t0 = time.monotonic()
             await off.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))
-            await asyncio.sleep(2.5)
-            t1 = time.monotonic()
+            east = (0.0, 1.0, 0.0)
+            reached = await rec.until(
+                lambda pv: (
+                    math.dist(
+                        (pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s), east
+                    )
+                    < 0.15
+                ),
+                5.0,
+            )
+            # Then it must hold the velocity: every sample of the next 0.5 s (a window of
+            # time, nothing to await but its end).
+            await asyncio.sleep(max(0.0, reached + 0.5 - time.monotonic()))
+            t1 = reached + 0.5
             out["velocity"] = [
                 (v.velocity.north_m_s, v.velocity.east_m_s, v.velocity.down_m_s)
                 for v in rec.since(rec.pv, t1 - 0.5, t1)
             ]
             p = rec.last_pv().position
             await off.set_position_ned(PositionNedYaw(p.north_m, p.east_m, -1.5, 0.0))
-            await asyncio.sleep(4.0)
+            await rec.at_rest(10.0)
 
             # Attitude: 5 degrees nose down at hover thrust -> accelerate north.
             pitch_deg = -5.0
@@ -220,6 +287,7 @@ def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
             t0 = time.monotonic()
             thrust = HOVER_THRUST / math.cos(math.radians(pitch_deg))
             await off.set_attitude(Attitude(0.0, pitch_deg, 0.0, thrust))
+            # The velocity gained over a fixed 1.5 s of attitude: a window, nothing to await.
             await asyncio.sleep(1.5)
             t1 = time.monotonic()
             v1 = rec.last_pv().velocity
@@ -231,12 +299,13 @@ def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
             out["attitude"] = [_euler_deg(q) for q in rec.since(rec.att, t0 + 0.5, t1)]
             p = rec.last_pv().position
             await off.set_position_ned(PositionNedYaw(p.north_m, p.east_m, -1.5, 0.0))
-            await asyncio.sleep(4.0)
+            await rec.at_rest(10.0)
 
             # Body rates: yaw at 30 deg/s for 2 s at hover thrust.
             rate_deg_s = 30.0
             t0 = time.monotonic()
             await off.set_attitude_rate(AttitudeRate(0.0, 0.0, rate_deg_s, HOVER_THRUST))
+            # The yaw turned over a fixed 2 s: a window of time, nothing to await.
             await asyncio.sleep(2.0)
             t1 = time.monotonic()
             att = [(t, q) for t, q in rec.att if t0 + 0.5 <= t <= t1]
@@ -245,7 +314,7 @@ def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
             )
             p = rec.last_pv().position
             await off.set_position_ned(PositionNedYaw(p.north_m, p.east_m, -1.5, 0.0))
-            await asyncio.sleep(3.0)
+            await rec.at_rest(10.0)
 
             await off.stop()
             await aio.first_matching(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 3)
@@ -311,13 +380,14 @@ def test_offboard_refused_without_setpoints(sim, gcs, aio, mav) -> None:
             assert await tel.flight_mode() != FlightMode.OFFBOARD
 
             # One setpoint makes the switch possible; once it is stale it is refused again.
-            gcs.send(mav.position_target(0.0, 0.0, -1.0))
+            setpoint_sent = gcs.send(mav.position_target(0.0, 0.0, -1.0))
             ack = await asyncio.to_thread(gcs.set_mode, *mav.OFFBOARD)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED, ack
             await asyncio.to_thread(gcs.wait_mode, mav.OFFBOARD, 3.0)
             ack = await asyncio.to_thread(gcs.set_mode, *mav.AUTO_LOITER)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED, ack
-            await asyncio.sleep(1.2)  # > COM_OF_LOSS_T since that setpoint
+            # > COM_OF_LOSS_T since that setpoint, on the sim's clock (where it is timed).
+            await asyncio.to_thread(gcs.wait_sim_clock, setpoint_sent, 1.2)
             ack = await asyncio.to_thread(gcs.set_mode, *mav.OFFBOARD)
             assert ack.result == rejected, ack
 
@@ -342,13 +412,13 @@ def test_offboard_loss_failsafe_hold_then_land(sim, gcs, aio, mav) -> None:
 
             # Stream setpoints ourselves (20 Hz, like MAVSDK) and switch to offboard.
             streamer = gcs.stream(lambda: mav.position_target(n, e, -1.5), 20.0)
-            await asyncio.sleep(0.3)
+            await wait_until_async(lambda: streamer.count >= 3, 2.0, "setpoints sent")
             ack = await asyncio.to_thread(gcs.set_mode, *mav.OFFBOARD)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED, ack
             await aio.first_matching(
                 tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3
             )
-            await asyncio.sleep(2.0)
+            await asyncio.to_thread(gcs.wait_settled, gcs.now())  # at rest in offboard
             at_loss = await asyncio.to_thread(gcs.position)
             last_setpoint = streamer.stop()
 
@@ -400,6 +470,8 @@ def test_offboard_loss_failsafe_hold_then_land(sim, gcs, aio, mav) -> None:
 
 @pytest.mark.timeout(90)
 def test_load_state_debug_float_array(sim, aio) -> None:
+    index = {name: i for i, name in enumerate(LOAD_FIELDS)}
+
     async def scenario() -> dict:
         async with aio.drone(sim.ports.offboard_remote()) as (_sdk, drone):
             action, tel = ActionAsync(drone), TelemetryAsync(drone)
@@ -421,8 +493,22 @@ def test_load_state_debug_float_array(sim, aio) -> None:
 
             tasks = [asyncio.create_task(record())]
             await _takeoff(aio, action, tel, 1.5)
-            await asyncio.sleep(1.0)
+            # The swing of the take-off has died down: 25 load samples (0.5 s) under 2 deg.
+            calm = math.radians(2)
+            await wait_until_async(
+                lambda: (
+                    len(loads) >= 25
+                    and all(
+                        abs(d["data"][index["phi_rad"]]) < calm
+                        and abs(d["data"][index["theta_rad"]]) < calm
+                        for _, d in loads[-25:]
+                    )
+                ),
+                10.0,
+                "the load at rest",
+            )
             hover_from = len(loads)
+            # Then 1 s of hover samples, each checked: a window of time, nothing to await.
             await asyncio.sleep(1.0)
             hover = loads[hover_from:]
             p = (await _position(tel)).position
@@ -430,6 +516,7 @@ def test_load_state_debug_float_array(sim, aio) -> None:
             await off.start()
             step_from = len(loads)
             await off.set_position_ned(PositionNedYaw(p.north_m + 2.0, p.east_m, -1.5, 0.0))
+            # The swing over the first 3 s of a 2 m step: a window of time, nothing to await.
             await asyncio.sleep(3.0)
             step = loads[step_from:]
             for task in tasks:
@@ -438,7 +525,6 @@ def test_load_state_debug_float_array(sim, aio) -> None:
             return {"meta": load_meta, "hover": hover, "step": step, "stream": stream}
 
     r = aio.run(scenario(), 75)
-    index = {name: i for i, name in enumerate(LOAD_FIELDS)}
     assert r["meta"], "no DEBUG_FLOAT_ARRAY received"
     assert r["meta"] == {(1, LOAD_COMPONENT_ID)}
     stream = r["stream"]
