@@ -23,6 +23,7 @@ import ast
 import asyncio
 import contextlib
 import ctypes
+import math
 import os
 import random
 import signal
@@ -411,3 +412,24 @@ class VehicleProcess(ChildProcess):
             ],
             stdout=False,
         )
+
+
+def telemetry_at_rest(
+    link: Any,
+    vehicle_id: int,
+    timeout_s: float = 10.0,
+    samples: int = 25,
+    speed_m_s: float = 0.05,
+) -> bool:
+    """Whether ``samples`` consecutive telemetry samples of ``vehicle_id`` that reach the
+    ground station's ``link`` (a ``FleetLink``) from now on (0.5 s at 50 Hz) are all slower
+    than ``speed_m_s``, within ``timeout_s``."""
+    seen = len(link.history(vehicle_id))
+
+    def rested() -> bool:
+        tail = link.history(vehicle_id)[seen:][-samples:]
+        return len(tail) == samples and all(
+            math.hypot(*r.telemetry.velocity_ned_m_s) < speed_m_s for r in tail
+        )
+
+    return wait_until(rested, timeout_s)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import math
 import os
 import socket
@@ -44,6 +45,8 @@ def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
     """PX4 custom_mode -> (main_mode, sub_mode)."""
     return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
+
+_round_trips = itertools.count(1_000_000_007)  # TIMESYNC ts1 of round_trip, never reused
 
 PX4_OFFBOARD = (6, 0)
 PX4_AUTO_TAKEOFF = (4, 2)
@@ -245,24 +248,14 @@ class MavClient:
                 self._cond.wait(remaining)
 
     def round_trip(self, timeout_s: float = 2.0) -> float:
-        """REQUEST_MESSAGE(AUTOPILOT_VERSION) and wait for its ACK: the sim handles a link's
-        datagrams in order, so whatever was sent on this link before has been handled (and
-        its answers sent) by then. Returns the time the ACK arrived."""
-        t = self.send(
-            mavlink.MAVLink_command_long_message(
-                1,
-                1,
-                mavlink.MAV_CMD_REQUEST_MESSAGE,
-                0,
-                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-                *[math.nan] * 6,
-            )
-        )
+        """A TIMESYNC request, and wait for its answer: the sim handles a link's datagrams in
+        order, so whatever was sent on this link before has been handled (and its answers,
+        if any, sent) by then. It adds no COMMAND_ACK, PARAM_VALUE or STATUSTEXT. Returns
+        the time the answer arrived."""
+        ts1 = next(_round_trips)
+        t = self.send(mavlink.MAVLink_timesync_message(0, ts1))
         return self.wait(
-            "COMMAND_ACK",
-            lambda m: m.command == mavlink.MAV_CMD_REQUEST_MESSAGE,
-            timeout_s=timeout_s,
-            since=t,
+            "TIMESYNC", lambda m: m.ts1 == ts1 and m.tc1 > 0, timeout_s=timeout_s, since=t
         ).t
 
     def wait_sim_clock(self, since: float, seconds: float, timeout_s: float = 5.0) -> None:

@@ -16,7 +16,13 @@ from groundstation.consensus.leader import VirtualLeader
 from groundstation.consensus.metrics import min_separation, sync_errors
 from groundstation.consensus.runner import with_hold
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import (
+    SimLinkProcess,
+    VehicleProcess,
+    free_tcp_port,
+    telemetry_at_rest,
+    wait_until,
+)
 from vehicle.interface import (
     Command,
     CommandKind,
@@ -95,7 +101,9 @@ def hovering() -> Iterator[Fleet]:
             fleet.send(i, Command(CommandKind.ARM))
             fleet.send(i, Command(CommandKind.TAKEOFF, altitude_m=1.5))
         assert wait_until(lambda: all(fleet.mode(i) == VehicleMode.HOVER for i in (1, 2)), 30)
-        time.sleep(1.0)
+        assert fleet.link is not None
+        for i in (1, 2):
+            assert telemetry_at_rest(fleet.link, i), f"vehicle {i} not at rest after take-off"
         yield fleet
     finally:
         fleet.close()
@@ -211,7 +219,9 @@ def test_stale_leader_stops_its_follower_and_the_subtree_holds_with_it(hovering:
         assert wait_until(lambda: fleet.mode(2) == VehicleMode.HOVER, 1.5)
         assert fleet.consensus_state(1).startswith("holding: neighbour telemetry stale: 200")
         assert fleet.consensus_state(2).startswith("holding: neighbour 1 stopped tracking")
-        time.sleep(2.5)  # past the plan's end: a ghost-follower would have flown on to it
+        # Past the plan's end, a ghost-follower would have flown on to it.
+        end_of_plan = start + trajectory.duration_s
+        assert wait_until(lambda: time.time() > end_of_plan, end_of_plan - time.time() + 1.0)
         assert all(fleet.mode(i) == VehicleMode.HOVER for i in (1, 2))
         here = {i: fleet.position(i) for i in (1, 2)}
         end_slot = trajectory.sample(trajectory.duration_s).position_ned_m + OFFSETS[1]

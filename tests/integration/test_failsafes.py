@@ -18,7 +18,7 @@ import pytest
 
 from groundstation.fault_run import PlantLog
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.helpers import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import VehicleProcess, free_tcp_port, telemetry_at_rest, wait_until
 from vehicle.interface import Command, CommandKind, Keys, SampledTrajectory, VehicleMode
 
 pytestmark = [pytest.mark.integration]
@@ -133,7 +133,7 @@ def test_vehicle_killed_plant_holds_then_lands_and_a_restart_reports_without_mov
             assert link.send(1, Command(CommandKind.ARM)).accepted
             assert link.send(1, Command(CommandKind.TAKEOFF, altitude_m=1.5)).accepted
             assert wait_until(lambda: mode() == VehicleMode.HOVER, 30), link.status(1)
-            time.sleep(1.0)
+            assert telemetry_at_rest(link, 1), "not at rest after the take-off"
             record = link.latest(1)
             assert record is not None
             trajectory = _cubic(np.array(record.telemetry.position_ned_m), 4.0, 8.0)
@@ -144,7 +144,15 @@ def test_vehicle_killed_plant_holds_then_lands_and_a_restart_reports_without_mov
                 CommandKind.START_TRAJECTORY, trajectory_id="long", start_unix_s=time.time()
             )
             assert link.send(1, start).accepted
-            time.sleep(2.5)
+            # Kill it mid-move, where the cubic is 2.5 s in.
+            mid_move = trajectory.sample(2.5).position_ned_m
+            assert wait_until(
+                lambda: (
+                    (r := link.latest(1)) is not None
+                    and r.telemetry.position_ned_m[0] >= mid_move[0]
+                ),
+                8.0,
+            ), link.latest(1)
 
             killed = time.time()
             os.killpg(vehicles[0].proc.pid, signal.SIGKILL)
@@ -161,6 +169,8 @@ def test_vehicle_killed_plant_holds_then_lands_and_a_restart_reports_without_mov
             assert hold is not None and hold["failsafe"]
             assert 0.9 <= hold["unix_s"] - killed <= 1.3  # COM_OF_LOSS_T = 1 s
 
+            # The new vehicle comes 2 s after the old one died, while the plant holds (it
+            # lands after COM_OBL_LAND_T): a point in time the scenario sets, nothing to await.
             time.sleep(max(0.0, killed + 2.0 - time.time()))
             restarted = time.time()
             vehicles.append(VehicleProcess(1, sim.ports.offboard_remote(0), endpoint))

@@ -147,7 +147,9 @@ def test_a_dying_vehicle_ends_the_run_cleanly(tmp_path: Path) -> None:
             return pids
 
         assert wait_until(lambda: bool(vehicle_pids()), 60)
-        time.sleep(8.0)  # mid-mission
+        # Mid-mission. The launcher's children log to files that say nothing of the mission's
+        # phase, and its ground station's Zenoh endpoint is its own: timed from the start.
+        time.sleep(8.0)
         for pid in vehicle_pids():
             os.kill(pid, signal.SIGKILL)
         out, _ = launcher.communicate(timeout=120)

@@ -15,7 +15,7 @@ import pytest
 
 from groundstation.link import FleetLink, GroundZenohSettings
 from sim_link.signing import SignatureCheck, Verdict, signing_timestamp
-from tests.helpers import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import VehicleProcess, free_tcp_port, telemetry_at_rest, wait_until
 from tests.integration.conftest import MavClient, SimLinkProcess
 from vehicle.interface import Command, CommandKind, Keys, VehicleMode
 
@@ -44,6 +44,8 @@ def _sign_with(client: MavClient, key: bytes | None, link_id: int = 1) -> None:
 def _no_ack(client: MavClient, command: int, window_s: float = 1.0) -> bool:
     t = client.now()
     client.send(client.mav.command_long_encode(1, 1, command, 0, 1, *[math.nan] * 6))
+    # An absence over a window: the client is not trusted, so no later request of its own
+    # would be answered to show that this one was handled.
     time.sleep(window_s)
     return not client.select("COMMAND_ACK", lambda m: m.command == command, since=t)
 
@@ -94,13 +96,13 @@ def test_signed_sim_link_ignores_unsigned_wrong_and_replayed_input(
     replayed = gcs.sent[-1]
     t = gcs.now()
     gcs.send_raw(replayed)
-    time.sleep(1.0)
+    gcs.round_trip()  # a fresh signed request after it: an ACK of the replay comes first
     assert not gcs.select("COMMAND_ACK", since=t)
     _sign_with(offboard, key)
     for _ in range(5):
         offboard.send(_setpoint(offboard))
         time.sleep(0.02)
-    time.sleep(0.3)
+    offboard.round_trip()  # they have been handled
 
     stats = sim.final_stats()["vehicles"][0]
     gcs_stats, offboard_stats = stats["links"]["gcs"], stats["links"]["offboard"]
@@ -140,7 +142,7 @@ def test_only_a_vehicle_with_the_key_flies_a_signed_sim_link(
                 reply = link.send(1, Command(CommandKind.TAKEOFF, altitude_m=1.0))
                 assert reply.accepted, reply.reason
                 assert wait_until(lambda: mode() == VehicleMode.HOVER, 30), link.status(1)
-                time.sleep(1.0)
+                assert telemetry_at_rest(link, 1), "not at rest after the take-off"
                 record = link.latest(1)
                 assert record is not None
                 assert record.telemetry.position_ned_m[2] == pytest.approx(-1.0, abs=0.15)

@@ -100,7 +100,9 @@ def test_ground_station_cut_off_mid_trajectory_holds_lands_and_keeps_the_recordi
             station.kill()
             out, err = station.communicate()
             pytest.fail(f"never tracking; ground station said:\n{out[-2000:]}\n{err[-3000:]}")
-        time.sleep(3.5)  # the start is scheduled ~1.5 s ahead: about 2 s into the 8 s move
+        # The start is scheduled ~1.5 s ahead: about 2 s into the 8 s move. The observer sees
+        # modes, not the plan's clock or positions, so the cut is timed from TRACKING.
+        time.sleep(3.5)
         cut = time.time()
         _ip("link", "set", outside, "down")
 

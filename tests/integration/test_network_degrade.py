@@ -125,7 +125,9 @@ def test_zenoh_link_degraded_mid_trajectory_holds_lands_and_keeps_what_arrived(
             station.kill()
             out, err = station.communicate()
             pytest.fail(f"never tracking; ground station said:\n{out[-2000:]}\n{err[-3000:]}")
-        time.sleep(3.5)  # about 2 s into the 8 s move
+        # About 2 s into the 8 s move. The observer sees modes, not the plan's clock or
+        # positions, so the degradation is timed from TRACKING.
+        time.sleep(3.5)
         degraded = time.time()
         try:
             _degrade(namespace, inside, LOSS_PCT)

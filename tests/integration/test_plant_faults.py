@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import free_udp_port_block
+from tests.helpers import free_udp_port_block, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -23,6 +23,7 @@ def _from_autopilot(m) -> bool:  # type: ignore[no-untyped-def]
 
 def _count(client, kind: str, window_s: float) -> int:  # type: ignore[no-untyped-def]
     t0 = client.now()
+    # A count over a window of time: nothing to await but the window's end.
     time.sleep(window_s)
     return len(client.select(kind, _from_autopilot, since=t0, until=t0 + window_s))
 
@@ -99,7 +100,9 @@ def test_scheduled_link_fault_applies_at_its_simulated_time(
     sim = sim_factory("--fault", "link:vehicle=1,loss=100@t=1.5", "--events", str(events))
     offboard = mav_client_factory(sim.ports.offboard_remote(0), sim.ports.offboard_local(0))
     offboard.heartbeat(timeout_s=10.0, since=-math.inf)
-    time.sleep(2.0)
+    # The sim logs the fault as it applies it; what it sent before has arrived 0.1 s later.
+    assert wait_until(lambda: events.exists() and '"fault"' in events.read_text(), 10.0)
+    time.sleep(0.1)
     assert _count(offboard, "ATTITUDE", 1.0) == 0  # everything lost
     sim.stop()
     fault = next(json.loads(line) for line in events.open() if '"fault"' in line)

@@ -181,8 +181,7 @@ def test_every_command_long_is_acknowledged(sim, gcs, mav, mav_client_factory) -
         gcs.send(mavlink.MAVLink_command_long_message(1, 1, command, 0, *[math.nan] * 7))
     gcs.wait_count("COMMAND_ACK", len(burst), lambda m: m.command in burst, since=t)
     gcs.round_trip()  # a second ACK of any of them would have arrived by now
-    request = mavlink.MAV_CMD_REQUEST_MESSAGE  # round_trip's own
-    acked = [r.msg.command for r in gcs.select("COMMAND_ACK", since=t) if r.msg.command != request]
+    acked = [r.msg.command for r in gcs.select("COMMAND_ACK", since=t)]
     assert sorted(acked) == sorted(burst)
 
     # SET_MESSAGE_INTERVAL applies to the link it came on, as in PX4.

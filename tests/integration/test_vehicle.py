@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import (
+    SimLinkProcess,
+    VehicleProcess,
+    free_tcp_port,
+    telemetry_at_rest,
+    wait_until,
+)
 from vehicle.interface import (
     MAGIC,
     SCHEMA_VERSION,
@@ -42,6 +48,9 @@ class Stack:
         assert record is not None, "no telemetry"
         return np.array(record.telemetry.position_ned_m)
 
+    def at_rest(self, timeout_s: float = 10.0) -> bool:
+        return telemetry_at_rest(self.link, 1, timeout_s)
+
     def command(self, command: Command, timeout_s: float = 10.0):  # type: ignore[no-untyped-def]
         return self.link.send(1, command, timeout_s)
 
@@ -51,7 +60,7 @@ class Stack:
         reply = self.command(Command(CommandKind.TAKEOFF, altitude_m=altitude_m))
         assert reply.accepted, reply.reason
         assert wait_until(lambda: self.mode() == VehicleMode.HOVER, 30), self.link.status(1)
-        time.sleep(1.0)
+        assert self.at_rest(), "not at rest after the take-off"
 
 
 @pytest.fixture
@@ -210,6 +219,7 @@ def test_rejects_malformed_and_out_of_range_input_with_reasons(stack_factory) ->
         Command(CommandKind.START_TRAJECTORY, trajectory_id="far", start_unix_s=time.time())
     )
     assert not reply.accepted and "max_start_distance_m" in reply.reason
+    # Nothing moves for 0.5 s: an absence over a window of time, nothing to await.
     time.sleep(0.5)
     assert np.linalg.norm(stack.position() - before) < 0.1  # nothing of it reached the autopilot
     status = stack.link.status(1)
@@ -227,7 +237,9 @@ def test_ground_station_loss_holds_within_a_second_then_lands(stack_factory) -> 
     assert stack.command(
         Command(CommandKind.START_TRAJECTORY, trajectory_id="long", start_unix_s=time.time())
     ).accepted
-    time.sleep(3.0)
+    # Cut the link mid-move, where the cubic is 3 s in (near its top speed).
+    three_s_in = trajectory.sample(3.0).position_ned_m
+    assert wait_until(lambda: stack.position()[0] >= three_s_in[0], 8.0), stack.position()
     stack.link.pause_heartbeat(True)
     cut = time.monotonic()
     assert wait_until(lambda: stack.mode() == VehicleMode.HOLD, 3.0)
@@ -238,6 +250,7 @@ def test_ground_station_loss_holds_within_a_second_then_lands(stack_factory) -> 
     # Silence is counted from the last heartbeat (5 Hz, so up to 0.2 s before the pause): the
     # 1 s timeout, then the hold at once (a control tick plus a status message).
     assert 0.75 < reaction_s < 1.3
+    # The hold is watched for 2 s (the land delay is 3 s): a window of time, nothing to await.
     time.sleep(2.0)
     drift = float(np.linalg.norm(stack.position() - hold_position))
     assert drift <= 0.5
@@ -260,7 +273,8 @@ def test_attitude_mode_flies_the_trajectory_from_the_vehicles_outer_loop(stack_f
     ).accepted
     assert wait_until(lambda: stack.mode() == VehicleMode.TRACKING, 2)
     assert wait_until(lambda: stack.mode() == VehicleMode.HOVER, 10)
-    time.sleep(2.0)  # the outer loop has no integrator: give it time to settle
+    # The outer loop has no integrator: it settles slowly, so wait until it is at rest.
+    assert stack.at_rest(10.0), "not at rest after the move"
     end = trajectory.sample(trajectory.duration_s).position_ned_m
     assert np.linalg.norm(stack.position() - end) < 0.3
     status = stack.link.status(1)

@@ -86,6 +86,24 @@ async def take_off(link: AutopilotLink, *, check_refusals: bool = False) -> None
     )
 
 
+async def at_rest(
+    link: AutopilotLink, samples: int = 25, speed_m_s: float = 0.05, timeout_s: float = 10.0
+) -> None:
+    """Until ``samples`` consecutive position samples from now on (0.5 s at 50 Hz) are all
+    slower than ``speed_m_s``."""
+    run, last = 0, link.state.position_received_monotonic_s
+
+    def rested() -> bool:
+        nonlocal run, last
+        if link.state.position_received_monotonic_s != last:
+            last = link.state.position_received_monotonic_s
+            slow = math.hypot(*link.state.velocity_ned_m_s) < speed_m_s
+            run = run + 1 if slow else 0
+        return run >= samples
+
+    await wait_until_async(rested, timeout_s, "the vehicle at rest", poll_s=0.005)
+
+
 async def stream_smooth_move(
     link: AutopilotLink, start: tuple[float, ...], goal: tuple[float, ...], duration_s: float
 ) -> None:
@@ -150,7 +168,11 @@ def test_flight_with_load(sims: Callable[..., SimLinkProcess]) -> None:
             await take_off(link, check_refusals=True)
             with pytest.raises(AutopilotError, match="disarm rejected by the autopilot: COMMAND_"):
                 await link.disarm()  # in the air
-            await asyncio.sleep(1.0)
+            # The take-off has ended (the landed state moved on) and the vehicle is at rest.
+            await wait_until_async(
+                lambda: link.state.landed_state_name != "TAKING_OFF", 10.0, "the landed state"
+            )
+            await at_rest(link)
             check_hanging_load(link)
             assert link.state.armed and link.state.landed_state_name == "IN_AIR"
             assert 0.0 < link.state.battery_remaining <= 1.0
@@ -232,6 +254,7 @@ def test_link_loss_and_reconnect_without_resuming_offboard(
             await take_off(link)
             await link.start_offboard(link.state.position_ned_m, 0.0)
             refused: list[str] = []
+            streamed = [0]
 
             async def offboard_loop() -> None:
                 # As the vehicle's loop does: stream while offboard is active.
@@ -242,13 +265,15 @@ def test_link_loss_and_reconnect_without_resuming_offboard(
                         )
                     except AutopilotError as error:
                         refused.append(str(error))
+                    streamed[0] += 1
                     await asyncio.sleep(0.02)
 
             loop_task = asyncio.create_task(offboard_loop())
             await wait_until_async(
                 lambda: link.state.flight_mode_name == "OFFBOARD", 3.0, "OFFBOARD"
             )
-            await asyncio.sleep(1.0)
+            in_offboard = streamed[0]  # then streaming in OFFBOARD, as the vehicle's loop does
+            await wait_until_async(lambda: streamed[0] >= in_offboard + 25, 3.0, "25 setpoints")
 
             killed_at = time.monotonic()
             await asyncio.to_thread(first.kill)
