@@ -41,7 +41,10 @@ from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = Keys()
-SETTLE_S = 1.0  # TLS handshakes and declarations on a busy 2-core machine
+# TLS handshakes and declarations on a busy 2-core machine. What these tests check is an
+# absence (an intruder receives nothing, reaches nothing), and a declaration the access control
+# denies leaves no trace to await: the probes give it this long to take effect.
+SETTLE_S = 1.0
 
 
 def _telemetry(vehicle_id: int, seq: int = 1) -> bytes:
@@ -257,6 +260,8 @@ def test_vehicle_identity_cannot_command_or_speak_for_another_vehicle(
         deadline = time.monotonic() + 3.0
         while link.latest(2) is None and time.monotonic() < deadline:
             time.sleep(0.02)
+        # The forged puts went out after the control one: an absence, so they get 0.3 s more
+        # to arrive (a later control put would change the sample the test checks).
         time.sleep(0.3)
         assert link.latest(2) is not None and link.latest(2).telemetry.seq == 7  # type: ignore[union-attr]
         latest1 = link.latest(1)
@@ -264,7 +269,7 @@ def test_vehicle_identity_cannot_command_or_speak_for_another_vehicle(
         assert link.bad_messages == 1  # the payload that named vehicle 1 on vehicle 2's key
         # Nor may it serve vehicle 1's commands: the ground station reaches the real vehicle.
         impostor = intruder.declare_queryable(KEYS.command(1))
-        time.sleep(0.5)
+        time.sleep(0.5)  # a denied declaration leaves nothing to await (see SETTLE_S)
         reply = link.send(1, _hold(), timeout_s=5.0)
         assert reply.accepted, (reply.reason, responder.payloads, responder.errors)
         assert impostor.try_recv() is None
