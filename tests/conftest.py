@@ -1,0 +1,20 @@
+"""Suite-wide test configuration.
+
+Tests that start real PX4 SITL (``tests/integration/test_px4_*.py``) use PX4's FIXED ports
+(UDP 14540+i, TCP 4560+i), so no two of them may run at once. Each is put in the xdist group
+``px4`` here (or may mark itself ``@pytest.mark.xdist_group("px4")``): with pytest-xdist's
+``--dist loadgroup`` a group runs in one worker, one test after another. Every other test
+picks free ports (``tests.helpers``) and may run beside any test.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+PX4_GROUP = "px4"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.name.startswith("test_px4_"):
+            item.add_marker(pytest.mark.xdist_group(PX4_GROUP))
