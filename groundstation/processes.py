@@ -17,6 +17,19 @@ from typing import IO
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+# Where free_udp_block draws from, below Linux's ephemeral range (32768-60999). A test run
+# under pytest-xdist gives each worker's launchers a slice of their own ("low-high").
+PORT_RANGE_ENV = "LOADLIFT_PORT_RANGE"
+DEFAULT_PORT_RANGE = (20000, 32000)
+
+
+def port_range() -> tuple[int, int]:
+    spec = os.environ.get(PORT_RANGE_ENV, "")
+    if not spec:
+        return DEFAULT_PORT_RANGE
+    low, high = (int(part) for part in spec.split("-", 1))
+    return low, high
+
 
 @dataclass
 class Child:
@@ -50,8 +63,9 @@ class Child:
 
 def free_udp_block(count: int) -> int:
     rng = random.Random()
+    low, high = port_range()
     for _ in range(200):
-        base = rng.randrange(20000, 32000 - count)
+        base = rng.randrange(low, high - count)
         sockets: list[socket.socket] = []
         try:
             for port in range(base, base + count):
@@ -64,7 +78,7 @@ def free_udp_block(count: int) -> int:
         finally:
             for sock in sockets:
                 sock.close()
-    raise RuntimeError("no free block of UDP ports in 20000-32000")
+    raise RuntimeError(f"no free block of UDP ports in {low}-{high}")
 
 
 def free_tcp_port() -> int:

@@ -11,7 +11,13 @@ from __future__ import annotations
 
 import pytest
 
+from tests.helpers import reserve_launcher_ports
+
 PX4_GROUP = "px4"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    reserve_launcher_ports()  # in each xdist worker (and in a run without xdist)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

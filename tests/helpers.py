@@ -37,28 +37,42 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from groundstation.processes import sim_link_port_args
+from groundstation.processes import DEFAULT_PORT_RANGE, PORT_RANGE_ENV, sim_link_port_args
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # --- ports -------------------------------------------------------------------------------------
 
-PORT_RANGE = (20000, 32000)
+PORT_RANGE = DEFAULT_PORT_RANGE
 _used_ports: set[int] = set()
 _port_lock = threading.Lock()
 
 
-def worker_port_range() -> tuple[int, int]:
-    """This pytest process's slice of ``PORT_RANGE``: all of it without xdist, else the
-    ``k``-th of ``n`` equal slices for worker ``gwk`` (``PYTEST_XDIST_WORKER``)."""
+def _slice(which: int) -> tuple[int, int]:
+    """Slice ``which`` (0: this process's helpers, 1: the launchers it starts) of this pytest
+    process's share of ``PORT_RANGE``: 2 slices without xdist, ``2 n`` for ``n`` workers."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
-    if not worker.startswith("gw") or count <= 1:
-        return PORT_RANGE
-    index = int(worker[2:]) % count
-    span = (PORT_RANGE[1] - PORT_RANGE[0]) // count
-    low = PORT_RANGE[0] + index * span
+    if worker.startswith("gw") and count > 1:
+        index = int(worker[2:]) % count
+    else:
+        index, count = 0, 1
+    span = (PORT_RANGE[1] - PORT_RANGE[0]) // (2 * count)
+    low = PORT_RANGE[0] + (2 * index + which) * span
     return low, low + span
+
+
+def worker_port_range() -> tuple[int, int]:
+    """Where this pytest process's helpers draw ports from."""
+    return _slice(0)
+
+
+def reserve_launcher_ports() -> None:
+    """Give the launchers (``loadlift sitl``, ...) this pytest process starts a slice of ports
+    of their own (``LOADLIFT_PORT_RANGE``), so their ports never race a test's or another
+    worker's."""
+    low, high = _slice(1)
+    os.environ[PORT_RANGE_ENV] = f"{low}-{high}"
 
 
 def _bindable(kind: int, port: int, hosts: Sequence[str]) -> bool:
