@@ -114,11 +114,17 @@ class MavClient:
     remote: tuple[str, int]
     system_id: int = CLIENT_SYSTEM_ID
     component_id: int = CLIENT_COMPONENT_ID
+    # Whose datagrams it takes (default: ``remote``'s): a sim of some other run on this
+    # machine may send its GCS link to our port (nobody binds the port it sends to, so our
+    # free-port check cannot see it); its datagrams are counted in ``foreign`` and dropped.
+    peers: frozenset[tuple[str, int]] = frozenset()
+    foreign: int = 0
     history: list[Received] = field(default_factory=list)
     sent: list[bytes] = field(default_factory=list)  # every datagram sent, in order
     streamers: list[Streamer] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        self.peers = self.peers or frozenset({self.remote})
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", self.listen_port))
         self.sock.settimeout(0.2)
@@ -146,6 +152,9 @@ class MavClient:
                 continue
             except OSError:
                 return
+            if address not in self.peers:
+                self.foreign += 1
+                continue
             now = time.monotonic()
             messages = self._parser.parse_buffer(data) or []
             with self._cond:

@@ -103,7 +103,8 @@ def test_two_vehicles_have_their_own_system_ids_and_ports(sim, mav, mav_client_f
     for i in range(2):
         assert f"offboard udp {ports.offboard_local(i)}->{ports.offboard_remote(i)}" in start_line
         assert f"gcs udp {ports.gcs_local(i)}->{ports.gcs_port}" in start_line
-    gcs = mav_client_factory(ports.gcs_port, ports.gcs_local(0))
+    gcs_links = frozenset(("127.0.0.1", ports.gcs_local(i)) for i in (0, 1))
+    gcs = mav_client_factory(ports.gcs_port, ports.gcs_local(0), peers=gcs_links)
     offboard = [
         mav_client_factory(ports.offboard_remote(i), ports.offboard_local(i)) for i in (0, 1)
     ]

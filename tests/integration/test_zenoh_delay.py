@@ -52,7 +52,11 @@ class DelayRelay:
                 client, _ = self.listener.accept()
             except OSError:
                 return
-            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            except OSError:  # the ground station has ended (the vehicle reconnects at teardown)
+                client.close()
+                continue
             self._sockets += [client, upstream]
             self._pipe(client, upstream, "up")
             self._pipe(upstream, client, "down")
