@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 
 from groundstation.fault_run import Observer, PlantLog, recording_check
+from tests.helpers import VehicleProcess, free_tcp_port, wait_until
 from tests.integration.test_failsafes import LONG_MISSION
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port, wait_until
 from vehicle.interface import Keys
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -100,7 +100,9 @@ def test_ground_station_cut_off_mid_trajectory_holds_lands_and_keeps_the_recordi
             station.kill()
             out, err = station.communicate()
             pytest.fail(f"never tracking; ground station said:\n{out[-2000:]}\n{err[-3000:]}")
-        time.sleep(3.5)  # the start is scheduled ~1.5 s ahead: about 2 s into the 8 s move
+        # The start is scheduled ~1.5 s ahead: about 2 s into the 8 s move. The observer sees
+        # modes, not the plan's clock or positions, so the cut is timed from TRACKING.
+        time.sleep(3.5)
         cut = time.time()
         _ip("link", "set", outside, "down")
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.vehicle_stack import VehicleProcess, free_tcp_port
+from tests.helpers import VehicleProcess, free_tcp_port, wait_tcp_accepts
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,7 +52,11 @@ class DelayRelay:
                 client, _ = self.listener.accept()
             except OSError:
                 return
-            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            except OSError:  # the ground station has ended (the vehicle reconnects at teardown)
+                client.close()
+                continue
             self._sockets += [client, upstream]
             self._pipe(client, upstream, "up")
             self._pipe(upstream, client, "down")
@@ -120,7 +124,9 @@ def test_a_mission_flies_over_a_delayed_zenoh_link_without_a_failsafe(
     vehicle: VehicleProcess | None = None
     finished = False
     try:
-        time.sleep(1.0)  # the ground station listens before the relay connects upstream
+        # The relay connects upstream when the vehicle connects to it: the ground station must
+        # be listening by then (it takes a second or more to import and open its session).
+        wait_tcp_accepts(ground_port, timeout_s=60.0, process=station)
         relay = DelayRelay(ground_port, DELAY_S)
         vehicle = VehicleProcess(1, sim.ports.offboard_remote(0), f"tcp/127.0.0.1:{relay.port}")
         try:
