@@ -21,8 +21,8 @@ from typing import Any
 
 import pytest
 
+from tests.helpers import wait_until
 from tests.integration.test_launcher import loadlift_processes, marked_env
-from tests.integration.vehicle_stack import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]

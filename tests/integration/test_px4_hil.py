@@ -22,8 +22,8 @@ from pymavlink import mavutil
 
 from groundstation import px4_sitl
 from sim_link.physics.plant import quaternion_to_euler
+from tests.helpers import wait_until
 from tests.integration.test_launcher import loadlift_processes, marked_env
-from tests.integration.vehicle_stack import wait_until
 from vehicle.autopilot import AutopilotLink
 
 ROOT = Path(__file__).resolve().parents[2]
