@@ -204,3 +204,42 @@ def _fly_default_mission(tmp_path: Path) -> subprocess.CompletedProcess[str]:
         text=True,
         timeout=400,
     )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_four_real_px4_reach_consensus_on_the_plant(tmp_path: Path) -> None:
+    """Slow tier (about 2 min): the consensus mission with four PX4 instances, each with its
+    own slung load, followers in sync within 0.10 m after 3 s (issue target with real PX4)."""
+    before = loadlift_processes()
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "groundstation",
+            "sitl",
+            "--autopilot",
+            "px4",
+            "--px4-dir",
+            str(PX4_DIR),
+            "--mission",
+            "consensus",
+            "--vehicles",
+            "4",
+            "--json",
+            "--logs",
+            str(tmp_path / "logs"),
+        ],
+        cwd=ROOT,
+        env=marked_env(),
+        capture_output=True,
+        text=True,
+        timeout=880,
+    )
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["ok"] is True and summary["autopilot"] == "px4", summary
+    assert summary["sync_error_max_after_3s_m"] <= 0.10, summary
+    assert summary["min_separation_m"] >= 1.0, summary
+    assert wait_until(lambda: not (loadlift_processes() - before), 10.0), (
+        loadlift_processes() - before
+    )
