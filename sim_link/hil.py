@@ -47,6 +47,8 @@ from sim_link.mavlink_endpoint import (
     LOAD_ARRAY_NAME,
     LOAD_COMPONENT_ID,
     Home,
+    load_fields,
+    load_source_heartbeat,
 )
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, preset
@@ -449,60 +451,20 @@ class HilInstance:
 
     def send_load(self, t_wall_s: float) -> None:
         """The load, as a motion-capture system reports it to the vehicle process."""
-        p = self.plant.param_vector
-        cable = self.vehicle.cable_sample
-        payload = self.config.shared_payload
-        if cable is not None and payload is not None:
-            # This vehicle's cable to the shared payload, and the payload itself.
-            data = [
-                *cable.angles_rad,
-                *cable.rates_rad_s,
-                *cable.payload_position_ned_m,
-                *cable.payload_velocity_ned_m_s,
-                1.0 if cable.taut else 0.0,
-                payload.cable_length_m,
-                payload.mass_kg,
-            ]
-        elif p[dyn.P_LOAD_MASS] > 0.0:
-            x = self.plant.state_vector
-            pos = np.empty(3)
-            vel = np.empty(3)
-            dyn.load_kinematics(x, p, pos, vel)
-            data = [
-                x[dyn.LOAD_PHI],
-                x[dyn.LOAD_THETA],
-                x[dyn.LOAD_DPHI],
-                x[dyn.LOAD_DTHETA],
-                *pos,
-                *vel,
-                x[dyn.LOAD_TAUT],
-                p[dyn.P_CABLE],
-                p[dyn.P_LOAD_MASS],
-            ]
-        else:
+        data = load_fields(self.plant, self.vehicle.cable_sample, self.config.shared_payload)
+        if data is None:
             return
-        data += [0.0] * (58 - len(data))
         message = mavlink.MAVLink_debug_float_array_message(
             time_usec=int(t_wall_s * 1e6),
             name=LOAD_ARRAY_NAME,
             array_id=LOAD_ARRAY_ID,
-            data=[float(v) for v in data],
+            data=data,
         )
         self._send_load_link(message)
         self.stats.load_messages += 1
 
     def send_load_heartbeat(self) -> None:
-        """The load source is its own component; it must not look like an autopilot."""
-        self._send_load_link(
-            mavlink.MAVLink_heartbeat_message(
-                type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                autopilot=mavlink.MAV_AUTOPILOT_INVALID,
-                base_mode=0,
-                custom_mode=0,
-                system_status=mavlink.MAV_STATE_ACTIVE,
-                mavlink_version=3,
-            )
-        )
+        self._send_load_link(load_source_heartbeat())
 
     def _send_load_link(self, message: mavlink.MAVLink_message) -> None:
         # Nobody listening yet is fine: a motion-capture stream is not acknowledged either.

@@ -41,7 +41,8 @@ from sim_link.autopilot.px4 import (
     StatusText,
 )
 from sim_link.physics import dynamics as dyn
-from sim_link.physics.shared_payload import SharedPayload
+from sim_link.physics.plant import Plant
+from sim_link.physics.shared_payload import CableSample, SharedPayload
 from sim_link.signing import SignatureCheck, Verdict, signing_timestamp
 
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -816,19 +817,7 @@ class VehicleEndpoint:
         if message is not None:
             self._send(link, message, self._load_encoder if name == "LOAD" else None)
         if name == "HEARTBEAT" and self.autopilot.vehicle.plant.param_vector[dyn.P_LOAD_MASS] > 0:
-            # The load tracker is its own component; it must not look like an autopilot.
-            self._send(
-                link,
-                mavlink.MAVLink_heartbeat_message(
-                    type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                    autopilot=mavlink.MAV_AUTOPILOT_INVALID,
-                    base_mode=0,
-                    custom_mode=0,
-                    system_status=mavlink.MAV_STATE_ACTIVE,
-                    mavlink_version=3,
-                ),
-                self._load_encoder,
-            )
+            self._send(link, load_source_heartbeat(), self._load_encoder)
 
     def _send_autopilot_version(self, link: Link) -> None:
         capabilities = (
@@ -1030,41 +1019,9 @@ class VehicleEndpoint:
         if name == "SYSTEM_TIME":
             return mavlink.MAVLink_system_time_message(int(self._wall_clock() * 1e6), boot_ms)
         if name == "LOAD":
-            p = vehicle.plant.param_vector
-            cable = vehicle.cable_sample
-            if cable is not None and self.shared_payload is not None:
-                # This vehicle's cable to the shared payload, and the payload itself.
-                data = [
-                    *cable.angles_rad,
-                    *cable.rates_rad_s,
-                    *cable.payload_position_ned_m,
-                    *cable.payload_velocity_ned_m_s,
-                    1.0 if cable.taut else 0.0,
-                    self.shared_payload.cable_length_m,
-                    self.shared_payload.mass_kg,
-                ]
-            elif p[dyn.P_LOAD_MASS] > 0.0:
-                pos = np.empty(3)
-                vel = np.empty(3)
-                dyn.load_kinematics(x, p, pos, vel)
-                data = [
-                    x[dyn.LOAD_PHI],
-                    x[dyn.LOAD_THETA],
-                    x[dyn.LOAD_DPHI],
-                    x[dyn.LOAD_DTHETA],
-                    pos[0],
-                    pos[1],
-                    pos[2],
-                    vel[0],
-                    vel[1],
-                    vel[2],
-                    x[dyn.LOAD_TAUT],
-                    p[dyn.P_CABLE],
-                    p[dyn.P_LOAD_MASS],
-                ]
-            else:
+            data = load_fields(vehicle.plant, vehicle.cable_sample, self.shared_payload)
+            if data is None:
                 return None
-            data += [0.0] * (58 - len(data))
             return mavlink.MAVLink_debug_float_array_message(
                 time_usec=int(self._wall_clock() * 1e6),
                 name=LOAD_ARRAY_NAME,
@@ -1083,6 +1040,57 @@ class VehicleEndpoint:
                 z=estimate[2],
             )
         return None
+
+
+def load_source_heartbeat() -> mavlink.MAVLink_heartbeat_message:
+    """The load tracker's heartbeat: it is its own component and must not look like an
+    autopilot."""
+    return mavlink.MAVLink_heartbeat_message(
+        type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot=mavlink.MAV_AUTOPILOT_INVALID,
+        base_mode=0,
+        custom_mode=0,
+        system_status=mavlink.MAV_STATE_ACTIVE,
+        mavlink_version=3,
+    )
+
+
+def load_fields(
+    plant: Plant, cable: CableSample | None, shared_payload: SharedPayload | None
+) -> list[float] | None:
+    """``data`` of the load message (``LOAD_FIELDS``, padded to the array's 58 floats): the
+    vehicle's cable to a shared payload and the payload, or its own slung load; None without
+    a load."""
+    p = plant.param_vector
+    x = plant.state_vector
+    if cable is not None and shared_payload is not None:
+        data = [
+            *cable.angles_rad,
+            *cable.rates_rad_s,
+            *cable.payload_position_ned_m,
+            *cable.payload_velocity_ned_m_s,
+            1.0 if cable.taut else 0.0,
+            shared_payload.cable_length_m,
+            shared_payload.mass_kg,
+        ]
+    elif p[dyn.P_LOAD_MASS] > 0.0:
+        pos = np.empty(3)
+        vel = np.empty(3)
+        dyn.load_kinematics(x, p, pos, vel)
+        data = [
+            x[dyn.LOAD_PHI],
+            x[dyn.LOAD_THETA],
+            x[dyn.LOAD_DPHI],
+            x[dyn.LOAD_DTHETA],
+            *pos,
+            *vel,
+            x[dyn.LOAD_TAUT],
+            p[dyn.P_CABLE],
+            p[dyn.P_LOAD_MASS],
+        ]
+    else:
+        return None
+    return [float(v) for v in data] + [0.0] * (58 - len(data))
 
 
 def _param_name(raw: bytes | str) -> str:

@@ -166,7 +166,7 @@ def test_the_default_mission_flown_by_real_px4_with_the_slung_load(tmp_path: Pat
     held = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     held.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + px4_sitl.free_instance_base(1)))
     try:
-        result = _fly_default_mission(tmp_path)
+        result = _sitl_on_px4(tmp_path)
     finally:
         held.close()
     assert result.returncode == 0, result.stdout + result.stderr
@@ -183,7 +183,10 @@ def test_the_default_mission_flown_by_real_px4_with_the_slung_load(tmp_path: Pat
     )
 
 
-def _fly_default_mission(tmp_path: Path) -> subprocess.CompletedProcess[str]:
+def _sitl_on_px4(
+    tmp_path: Path, *args: str, timeout_s: float = 400
+) -> subprocess.CompletedProcess[str]:
+    """``loadlift sitl --autopilot px4`` with this module's process marker."""
     return subprocess.run(
         [
             sys.executable,
@@ -197,12 +200,13 @@ def _fly_default_mission(tmp_path: Path) -> subprocess.CompletedProcess[str]:
             "--json",
             "--logs",
             str(tmp_path / "logs"),
+            *args,
         ],
         cwd=ROOT,
         env=marked_env(),
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=timeout_s,
     )
 
 
@@ -212,30 +216,7 @@ def test_four_real_px4_reach_consensus_on_the_plant(tmp_path: Path) -> None:
     """Slow tier (about 2 min): the consensus mission with four PX4 instances, each with its
     own slung load, followers in sync within 0.10 m after 3 s (issue target with real PX4)."""
     before = loadlift_processes()
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "groundstation",
-            "sitl",
-            "--autopilot",
-            "px4",
-            "--px4-dir",
-            str(PX4_DIR),
-            "--mission",
-            "consensus",
-            "--vehicles",
-            "4",
-            "--json",
-            "--logs",
-            str(tmp_path / "logs"),
-        ],
-        cwd=ROOT,
-        env=marked_env(),
-        capture_output=True,
-        text=True,
-        timeout=880,
-    )
+    result = _sitl_on_px4(tmp_path, "--mission", "consensus", "--vehicles", "4", timeout_s=880)
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["ok"] is True and summary["autopilot"] == "px4", summary
     assert summary["sync_error_max_after_3s_m"] <= 0.10, summary
