@@ -24,6 +24,16 @@ _BENCH_RANGES: dict[str, list[tuple[str, float, float]]] = {
 }
 
 
+def _instance_counts(text: str) -> list[int]:
+    try:
+        counts = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated whole numbers such as 1,4, got {text!r}"
+        ) from None
+    return counts
+
+
 def _bench_input_error(args: argparse.Namespace) -> str:
     for name, low, high in _BENCH_RANGES[args.target]:
         value = getattr(args, name)
@@ -91,7 +101,11 @@ def _bench(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         for key, value in result.items():
-            print(f"{key:40s} {value}")
+            if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+                for row in value:  # one line per run
+                    print(f"{key:40s} " + "  ".join(f"{k}={v}" for k, v in row.items()))
+            else:
+                print(f"{key:40s} {value}")
     return 0
 
 
@@ -246,12 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     hil.add_argument(
         "--px4-instances",
-        type=lambda text: [int(v) for v in text.split(",")],
+        type=_instance_counts,
         default=[1, 4],
         metavar="N,N",
-        help="fleet sizes to measure, comma-separated (default: 1,4)",
+        help="fleet sizes to measure, comma-separated, each 1-10 (default: 1,4)",
     )
-    hil.add_argument("--duration-s", type=float, default=20.0, help="measured time per size")
+    hil.add_argument(
+        "--duration-s", type=float, default=20.0, help="measured wall time per size, s"
+    )
     hil.add_argument(
         "--report",
         type=Path,
@@ -418,13 +434,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1.0,
         metavar="SCALE",
-        help="with --autopilot px4: scale of the plant's sensor noise model (0: ideal sensors; "
-        "docs/px4-hil.md)",
+        help="with --autopilot px4: scale of the plant's sensor noise model, 0-100 (0: ideal "
+        "sensors; docs/px4-hil.md)",
     )
     sitl.add_argument(
         "--mavlink-signing",
         action="store_true",
-        help="a fresh MAVLink 2 signing key shared by sim_link and the vehicle processes",
+        help="a fresh MAVLink 2 signing key shared by sim_link and the vehicle processes "
+        "(--autopilot sim_link only)",
     )
     from groundstation.fault_cli import add_fault_argument
 

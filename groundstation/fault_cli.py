@@ -6,7 +6,8 @@ from __future__ import annotations
 from typing import Any
 
 FAULT_HELP = (
-    "inject a fault (repeatable). SPEC is KIND[:KEY=VALUE,...][@t=SECONDS], t counted from "
+    "inject a fault (repeatable; --autopilot sim_link only). SPEC is "
+    "KIND[:KEY=VALUE,...][@t=SECONDS], t counted from "
     "the first arm: link:vehicle=N[,loss=PCT][,latency_ms=MS][,jitter_ms=MS][,duplicate=PCT]"
     "[,corrupt=PCT] | motor:vehicle=N,index=I[,off=0|1] | cog:vehicle=N,x_m=X,y_m=Y,z_m=Z | "
     "gust:vehicle=N,north_n=F,east_n=F,down_n=F[,duration_s=S] | kill:groundstation | "

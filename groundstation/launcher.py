@@ -181,6 +181,19 @@ def run_sitl(config: SitlConfig) -> int:
             file=sys.stderr,
         )
         return 2
+    if not (math.isfinite(config.sensor_noise) and 0.0 <= config.sensor_noise <= 100.0):
+        print(
+            f"loadlift sitl: error: --sensor-noise must be in [0, 100], got {config.sensor_noise}",
+            file=sys.stderr,
+        )
+        return 2
+    if config.px4_dir is not None and config.autopilot == "sim_link":
+        print(
+            "loadlift sitl: error: --px4-dir is for --autopilot px4 or px4-sih (sim_link "
+            "needs no PX4 build)",
+            file=sys.stderr,
+        )
+        return 2
     if config.sensor_noise != 1.0 and config.autopilot != "px4":
         print(
             "loadlift sitl: error: --sensor-noise is the HIL plant's: use it with --autopilot px4",
@@ -468,7 +481,10 @@ def run_sitl(config: SitlConfig) -> int:
     if config.json_output:
         print(json.dumps(summary))
     else:
-        print(f"mission {summary.get('mission')}: {'ok' if summary.get('ok') else 'FAILED'}")
+        print(
+            f"mission {summary.get('mission')}: {'ok' if summary.get('ok') else 'FAILED'} "
+            f"(autopilot {config.autopilot})"
+        )
         for key in ("error", "land_error"):
             if key in summary:
                 print(f"  {key.replace('_', ' ')}: {summary[key]}")

@@ -59,9 +59,14 @@ def find_px4_dir(explicit: Path | None = None) -> Path:
         raise Px4Error(
             "no PX4 build given: pass --px4-dir DIR or set LOADLIFT_PX4_DIR, where DIR holds "
             "bin/px4 and etc/ (a PX4 checkout's build/px4_sitl_default after "
-            f"`make px4_sitl_default`, or {default_px4_dir()})"
+            "`make px4_sitl_default`, or the build shipped beside this project, "
+            "../shared/px4-sitl)"
         )
     directory = directory.expanduser().resolve()
+    if not directory.is_dir():
+        raise Px4Error(
+            f"{source} {directory} does not exist (expected a PX4 SITL build with bin/px4 and etc/)"
+        )
     missing = [
         name
         for name, ok in (

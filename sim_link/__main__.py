@@ -10,7 +10,7 @@ from pathlib import Path
 
 from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains, gains_from_dict
-from sim_link.hil import HilConfig, SensorNoise
+from sim_link.hil import MAX_INSTANCES, HilConfig, SensorNoise
 from sim_link.hil import main as hil_main
 from sim_link.mavlink_endpoint import Home
 from sim_link.physics.params import PRESETS
@@ -53,7 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_DefaultsFormatter,
     )
     parser.add_argument(
-        "--vehicles", type=int, default=1, help=f"number of vehicles (1-{MAX_VEHICLES})"
+        "--vehicles",
+        type=int,
+        default=1,
+        help=f"number of vehicles (1-{MAX_VEHICLES}; 1-{MAX_INSTANCES} with --hil)",
     )
     parser.add_argument(
         "--speed", type=float, default=1.0, help="simulated seconds per wall second"
@@ -202,9 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1.0,
         metavar="SCALE",
-        help="scale of the sensor noise and bias model (0: ideal sensors)",
+        help="scale of the sensor noise and bias model, 0-100 (0: ideal sensors)",
     )
-    hil.add_argument("--seed", type=int, default=0, help="random seed of the sensor noise")
+    hil.add_argument("--seed", type=int, default=0, help="random seed of the sensor noise (>= 0)")
     parser.add_argument(
         "--events",
         type=Path,
@@ -326,9 +329,22 @@ def hil_config_from_args(args: argparse.Namespace) -> HilConfig:
     )
 
 
+_HIL_ONLY = {
+    "hil_port_base": 4560,
+    "system_id_base": 1,
+    "sensor_noise": 1.0,
+    "seed": 0,
+}
+
+
 def cli(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if not args.hil:
+            for name, default in _HIL_ONLY.items():
+                if getattr(args, name) != default:
+                    option = "--" + name.replace("_", "-")
+                    raise ValueError(f"{option} applies only with --hil")
         if args.hil:
             hil_config = hil_config_from_args(args)
         else:

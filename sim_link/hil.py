@@ -178,6 +178,8 @@ class HilConfig:
                 f"sensor_period_s ({self.sensor_period_s}) must be a whole multiple of dt_s "
                 f"({self.dt_s})"
             )
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be a whole number >= 0, got {self.seed}")
         if not 1 <= self.system_id_base <= 255 - self.vehicles:
             raise ValueError(
                 f"system_id_base must be in 1..{255 - self.vehicles}, got {self.system_id_base}"

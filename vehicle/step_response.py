@@ -73,12 +73,22 @@ async def fly_steps(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m vehicle.step_response",
-        description="Offboard step responses of one autopilot (1.5 m hover), as one JSON line.",
+        description="FLIES THE VEHICLE: arms, takes off to 1.5 m, switches to offboard, steps "
+        "north and then in heading, lands. Prints the responses as one JSON line (for "
+        "`loadlift bench autopilots`). Meant for simulators; on real hardware only with room "
+        "to fly and a safety pilot.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--autopilot", required=True, help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
-    parser.add_argument("--north-m", type=float, default=1.0, help="position step, m north")
-    parser.add_argument("--yaw-deg", type=float, default=90.0, help="heading step, deg")
-    parser.add_argument("--record-s", type=float, default=8.0, help="time recorded per step")
+    parser.add_argument(
+        "--north-m", type=float, default=1.0, help="position step north, m (-5 to 5)"
+    )
+    parser.add_argument(
+        "--yaw-deg", type=float, default=90.0, help="heading step, deg (-180 to 180)"
+    )
+    parser.add_argument(
+        "--record-s", type=float, default=8.0, help="time recorded per step, s (1 to 60)"
+    )
     args = parser.parse_args(argv)
     for name, value, low, high in (
         ("--north-m", args.north_m, -5.0, 5.0),

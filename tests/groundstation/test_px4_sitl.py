@@ -61,6 +61,8 @@ def _fake_build(folder: Path) -> Path:
         (["--autopilot", "px4", "--mavlink-signing"], "sim_link"),
         (["--autopilot", "px4-sih", "--mission", "consensus-payload"], "SIH flies no load"),
         (["--autopilot", "px4-sih", "--sensor-noise", "0"], "--autopilot px4"),
+        (["--autopilot", "px4", "--sensor-noise", "-1"], "--sensor-noise must be in [0, 100]"),
+        (["--autopilot", "sim_link"], "--px4-dir is for --autopilot px4"),
     ],
 )
 def test_what_the_backend_cannot_do_is_refused_before_anything_starts(
@@ -93,3 +95,25 @@ def test_instance_slots_skip_busy_ports() -> None:
         holder.close()
     with pytest.raises(px4_sitl.Px4Error, match="not 11"):
         px4_sitl.free_instance_base(11)
+
+
+@pytest.mark.parametrize(
+    ("args", "reason"),
+    [
+        (["--seed", "3"], "--seed applies only with --hil"),
+        (["--sensor-noise", "0"], "--sensor-noise applies only with --hil"),
+        (["--hil", "--seed", "-3"], "seed must be a whole number >= 0"),
+        (["--hil", "--vehicles", "11"], "1..10 with --hil"),
+        (["--hil", "--controller", "fl"], "--controller does not apply with --hil"),
+    ],
+)
+def test_sim_link_hil_options_are_checked(args: list[str], reason: str) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "sim_link", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2, result.stderr
+    assert reason in result.stderr, result.stderr
