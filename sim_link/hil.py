@@ -525,6 +525,7 @@ class HilWorld:
         for instance in self.instances:
             self._selector.register(instance.server, selectors.EVENT_READ, (instance, "accept"))
             self._selector.register(instance.load_sock, selectors.EVENT_READ, (instance, "load"))
+        self._links: dict[int, socket.socket | None] = {}  # the PX4 link each index watches
         self.wall_elapsed_s = 0.0
 
     def __enter__(self) -> HilWorld:
@@ -540,21 +541,29 @@ class HilWorld:
         for instance in self.instances:
             instance.close()
 
+    def _watch_link(self, instance: HilInstance) -> None:
+        """Keep the selector on the instance's current PX4 connection: a link closes on a
+        failed send as well as on a read, and a PX4 that restarts connects anew."""
+        previous = self._links.get(instance.index)
+        if previous is instance.conn:
+            return
+        if previous is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._selector.unregister(previous)
+        if instance.conn is not None:
+            self._selector.register(instance.conn, selectors.EVENT_READ, (instance, "px4"))
+        self._links[instance.index] = instance.conn
+
     def _service(self, timeout_s: float) -> None:
         for key, _ in self._selector.select(max(0.0, timeout_s)):
             instance, role = key.data
             if role == "accept":
-                had = instance.conn
                 instance.accept()
-                if instance.conn is not None and had is None:
-                    self._selector.register(instance.conn, selectors.EVENT_READ, (instance, "px4"))
             elif role == "load":
                 instance.drain_load_socket()
             else:
-                conn = instance.conn
                 instance.receive()
-                if instance.conn is None and conn is not None:
-                    self._selector.unregister(conn)
+            self._watch_link(instance)
 
     def step(self, wall_start_s: float, stop: threading.Event) -> None:
         """One sensor tick: advance every plant on the motor outputs PX4 answered with, send
@@ -571,6 +580,7 @@ class HilWorld:
         self.tick += 1
         for instance in self.instances:
             instance.send_sensors(self.tick, self.t_s)
+            self._watch_link(instance)
             if self.tick % _LOAD_PERIOD_TICKS == 0:
                 instance.send_load(time.time())
             if self.tick % _HEARTBEAT_PERIOD_TICKS == 0 and instance.plant_has_load():

@@ -32,6 +32,7 @@ from sim_link.hil import (
 )
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, LoadKind, hummingbird
 from sim_link.px4_airframe import airframe_parameters, hover_thrust
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -188,6 +189,22 @@ def test_motor_outputs_lift_the_plant_and_the_load_goes_to_the_vehicle_port() ->
         assert stats.nonfinite_controls == 1 and stats.bad_packets >= 1
         w_half = 0.5 * hummingbird.rotor_speed_max_rad_s
         np.testing.assert_allclose(world.instances[0].rotor_command_rad_s, [0.0] + [w_half] * 3)
+
+
+def test_a_px4_that_restarts_connects_again_and_gets_samples() -> None:
+    with _world(lockstep_timeout_s=5.0) as (world, client, _vehicle):
+        _answer(client, 0, [0.0] * 4)  # in lockstep
+        _read(client, mavlink.MAVLink(None), 0.2)
+        client.close()  # PX4 stopped
+        assert wait_until(lambda: world.instances[0].stats.disconnects == 1, 5.0)
+        port = world.instances[0].server.getsockname()[1]
+        again = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+        try:
+            messages = _read(again, mavlink.MAVLink(None), 0.5)
+            assert len([m for m in messages if m.get_type() == "HIL_SENSOR"]) >= 25
+            assert world.instances[0].stats.connects == 2
+        finally:
+            again.close()
 
 
 def test_a_vehicle_without_load_sends_no_load_message() -> None:
