@@ -118,8 +118,18 @@ def _secure_args(config: SitlConfig, mission: Mission, logs: Path, endpoint: str
     return secured
 
 
-def _px4_refusal(config: SitlConfig, mission: Mission) -> str | None:
-    """Why this run cannot fly real PX4 (None when it can)."""
+def _backend_refusal(config: SitlConfig, mission: Mission) -> str | None:
+    """Why this run cannot fly with the autopilot it names (None when it can)."""
+    if config.autopilot not in AUTOPILOTS:
+        return f"--autopilot must be one of {', '.join(AUTOPILOTS)}, got {config.autopilot!r}"
+    if not (math.isfinite(config.sensor_noise) and 0.0 <= config.sensor_noise <= 100.0):
+        return f"--sensor-noise must be in [0, 100], got {config.sensor_noise}"
+    if config.sensor_noise != 1.0 and config.autopilot != "px4":
+        return "--sensor-noise is the HIL plant's: use it with --autopilot px4"
+    if config.autopilot == "sim_link":
+        if config.px4_dir is not None:
+            return "--px4-dir is for --autopilot px4 or px4-sih (sim_link needs no PX4 build)"
+        return None
     if config.faults:
         return "--fault injects faults into sim_link's built-in autopilot: use --autopilot sim_link"
     if config.mavlink_signing:
@@ -174,37 +184,11 @@ def run_sitl(config: SitlConfig) -> int:
         )
         return 2
     px4_dir: Path | None = None
-    if config.autopilot not in AUTOPILOTS:
-        print(
-            f"loadlift sitl: error: --autopilot must be one of {', '.join(AUTOPILOTS)}, "
-            f"got {config.autopilot!r}",
-            file=sys.stderr,
-        )
-        return 2
-    if not (math.isfinite(config.sensor_noise) and 0.0 <= config.sensor_noise <= 100.0):
-        print(
-            f"loadlift sitl: error: --sensor-noise must be in [0, 100], got {config.sensor_noise}",
-            file=sys.stderr,
-        )
-        return 2
-    if config.px4_dir is not None and config.autopilot == "sim_link":
-        print(
-            "loadlift sitl: error: --px4-dir is for --autopilot px4 or px4-sih (sim_link "
-            "needs no PX4 build)",
-            file=sys.stderr,
-        )
-        return 2
-    if config.sensor_noise != 1.0 and config.autopilot != "px4":
-        print(
-            "loadlift sitl: error: --sensor-noise is the HIL plant's: use it with --autopilot px4",
-            file=sys.stderr,
-        )
+    refusal = _backend_refusal(config, mission)
+    if refusal:
+        print(f"loadlift sitl: error: {refusal}", file=sys.stderr)
         return 2
     if config.autopilot != "sim_link":
-        refusal = _px4_refusal(config, mission)
-        if refusal:
-            print(f"loadlift sitl: error: {refusal}", file=sys.stderr)
-            return 2
         try:
             px4_dir = px4_sitl.find_px4_dir(config.px4_dir)
         except px4_sitl.Px4Error as error:
