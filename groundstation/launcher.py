@@ -29,6 +29,7 @@ from groundstation.processes import (
     spawn,
     wait_plant_ready,
 )
+from vehicle.interface import FrameMode
 
 
 @dataclass(frozen=True)
@@ -266,6 +267,10 @@ def run_sitl(config: SitlConfig) -> int:
             else [
                 "--controller",
                 mission.plant.controller,
+                # The plant lays out the frames the mission declares: each vehicle its own (as
+                # PX4 with GPS), or one arena frame (as motion capture).
+                "--frames",
+                "shared" if mission.fleet.frame == FrameMode.SHARED else "per-vehicle",
                 *secured.sim_link,
                 *fault_args,
                 *(["--events", str(events)] if specs else []),
@@ -305,7 +310,10 @@ def run_sitl(config: SitlConfig) -> int:
             return 1
 
     def start_px4() -> None:
-        """N PX4 instances; each one's local frame moved onto the common arena frame."""
+        """N PX4 instances. SIH: each spawns at its own point and keeps its own local frame,
+        as on a field. HIL: each local frame is moved onto the plant's arena frame (its origin
+        set before arming), because the plant's load feed, like a motion-capture feed, is in
+        that frame."""
         assert px4_dir is not None
         from sim_link.mavlink_endpoint import Home
 
@@ -323,6 +331,8 @@ def run_sitl(config: SitlConfig) -> int:
                 )
             )
         px4_sitl.wait_ready(px4_instances, min(config.timeout_s, PX4_READY_TIMEOUT_S))
+        if sih:
+            return
         home = Home()
         for instance in px4_instances:
             px4_sitl.set_global_origin(

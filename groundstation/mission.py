@@ -19,7 +19,7 @@ from groundstation.consensus.spec import ConsensusSpec, parse_consensus
 from sim_link.autopilot.laws import ControllerKind
 from sim_link.physics.params import FixedLoad, SlungLoad
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
-from vehicle.interface import Limits
+from vehicle.interface import AltitudeReference, FrameMode, Geodetic, Limits
 
 TRAJECTORY_METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead", "navigate", "file")
 NAVIGATION_CASES = ("swing-free", "fastest", "planner-current", "planner-next")
@@ -93,6 +93,18 @@ class NavigationSpec:
 
 
 @dataclass(frozen=True)
+class FleetSpec:
+    """``[fleet]``: the frame the vehicles fly in (``vehicle.frames``). ``gps``: each vehicle's
+    own local frame is placed through its GPS origin into the fleet frame around ``origin``
+    (default: the first vehicle's home); ``shared``: the vehicles' local frames already are one
+    frame (motion capture)."""
+
+    frame: FrameMode = FrameMode.GPS
+    origin: Geodetic | None = None
+    altitude: AltitudeReference = AltitudeReference.TAKE_OFF
+
+
+@dataclass(frozen=True)
 class Mission:
     name: str
     description: str
@@ -104,6 +116,7 @@ class Mission:
     obstacles: tuple[Obstacle, ...] = field(default=())
     navigation: NavigationSpec = field(default_factory=NavigationSpec)
     consensus: ConsensusSpec | None = None
+    fleet: FleetSpec = field(default_factory=FleetSpec)
 
 
 def shipped_missions() -> list[str]:
@@ -171,6 +184,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             "obstacles",
             "navigation",
             "consensus",
+            "fleet",
         },
     )
     name = reader.string(data, "name")
@@ -383,6 +397,7 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
             [(v.id, v.parent, v.offset_ned_m) for v in vehicle_specs],
             reader.fail,
         )
+    fleet = _fleet(reader.table(data, "fleet", required=False), reader)
     if plant.load == "shared":
         _check_shared_payload(source, plant, method, vehicle_specs)
     if not limits.min_altitude_m <= trajectory.altitude_m <= limits.max_altitude_m:
@@ -402,7 +417,49 @@ def parse_mission(data: dict[str, Any], source: str, vehicles: int | None = None
         tuple(obstacles),
         navigation,
         consensus,
+        fleet,
     )
+
+
+def _fleet(table: dict[str, Any], reader: _Reader) -> FleetSpec:
+    reader.keys(table, "fleet", {"frame", "origin", "altitude"})
+    frame = table.get("frame", FrameMode.GPS.value)
+    modes = [m.value for m in FrameMode]
+    if frame not in modes:
+        raise reader.fail(
+            "fleet.frame",
+            f"must be one of {', '.join(modes)} (gps: each vehicle's own GPS frame; shared: one "
+            f"frame for all, as motion capture), got {frame!r}",
+        )
+    mode = FrameMode(frame)
+    origin = None
+    if "origin" in table:
+        if mode != FrameMode.GPS:
+            raise reader.fail("fleet.origin", "only a gps fleet frame has an origin")
+        value = table["origin"]
+        if not (
+            isinstance(value, list)
+            and len(value) == 3
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        ):
+            raise reader.fail(
+                "fleet.origin", "must be [latitude_deg, longitude_deg, altitude_m AMSL]"
+            )
+        try:
+            origin = Geodetic(*(float(v) for v in value))
+        except ValueError as error:
+            raise reader.fail("fleet.origin", str(error)) from None
+    altitude = table.get("altitude", AltitudeReference.TAKE_OFF.value)
+    references = [a.value for a in AltitudeReference]
+    if altitude not in references:
+        raise reader.fail(
+            "fleet.altitude",
+            f"must be one of {', '.join(references)} (take-off: heights above each vehicle's "
+            f"take-off point; gps: from the GPS origins' altitudes), got {altitude!r}",
+        )
+    if altitude != AltitudeReference.TAKE_OFF.value and mode != FrameMode.GPS:
+        raise reader.fail("fleet.altitude", "only a gps fleet frame has an altitude reference")
+    return FleetSpec(mode, origin, AltitudeReference(altitude))
 
 
 def _trajectory_file(value: object, source: str) -> str:

@@ -324,6 +324,10 @@ def run_mission(
         progress.phase = "waiting for vehicles"
         fleet.wait_present(discovery_timeout_s)
         fleet.wait_mode([VehicleMode.IDLE], 30.0, "every vehicle ready on the ground (IDLE)")
+        progress.phase = f"fleet frame ({mission.fleet.frame.value})"
+        frame_summary = fleet.establish_frame(
+            mission.fleet.frame, mission.fleet.origin, mission.fleet.altitude
+        )
         first = time.time()
         # Plan on the ground: planning can take seconds (Nelder-Mead, a cold numba cache) and
         # must not delay the heartbeat while the vehicles hover. Each plan starts at the
@@ -380,6 +384,7 @@ def run_mission(
             "mission": mission.name,
             "vehicles": [summarize(link, i, start, move_end, first, landed, rate) for i in ids],
             "start_margin_s": round(start_margin_s, 3),
+            "frame": frame_summary,
         }
         warnings = []
         if unsettled:

@@ -17,6 +17,12 @@ Behaviour worth knowing:
   nothing is resumed: offboard must be started again explicitly.
 - Every MAVSDK failure surfaces as ``AutopilotError`` naming the action and MAVSDK's result,
   and every call is bounded in time.
+- Frames: this is the one place where the autopilot's local NED frame and the fleet frame
+  (``vehicle.frames``) meet. ``state`` and every setpoint are in the fleet frame, through
+  ``frame`` (identity until ``set_frame``); the load message is in the autopilot's local frame,
+  as its LOCAL_POSITION_NED. The autopilot's GPS origin, home and fix are kept in ``state`` as
+  reported (geodetic), and a change of the GPS origin (an estimator reset) moves the local
+  frame under the same fleet frame.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from mavsdk.asyncio.plugins.offboard import (
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync, TelemetryError
 
 from vehicle.autopilot_clock import WALL_MAPPING, AutopilotClock, ClockMapping
+from vehicle.frames import IDENTITY, AltitudeReference, FrameTransform, Geodetic
 from vehicle.link_latency import PROBE_PERIOD_S, LinkLatency
 from vehicle.mavlink_signing import SigningRelay
 
@@ -98,6 +105,11 @@ _LINK_HINT = "check the MAVLink link (URL, port, cable) and that the autopilot i
 HEARTBEAT_RATE_HZ = 5.0
 HEARTBEAT_REQUEST_PERIOD_S = 5.0
 _MAV_CMD_SET_MESSAGE_INTERVAL = 511
+_MAV_CMD_REQUEST_MESSAGE = 512
+_GPS_GLOBAL_ORIGIN_ID = 49
+_HOME_POSITION_ID = 242
+# PX4 sends GPS_GLOBAL_ORIGIN only when it changes (and on request): ask until one arrives.
+ORIGIN_REQUEST_PERIOD_S = 1.0
 # MAVSDK stops re-streaming setpoints if the autopilot does not show OFFBOARD this long after
 # start() (its watchdog); so do we.
 _OFFBOARD_CONFIRM_S = 3.0
@@ -175,6 +187,21 @@ class AutopilotState:
     """``time.monotonic()`` -> the autopilot's clock (time since boot, s), estimated from the
     TIMESYNC answers (``vehicle.autopilot_clock``); the local clock itself (epoch 0) until the
     first answer. Replaced whole, never mutated: read it once per use."""
+    local_position_ned_m: Vector3 = _NAN3
+    """Vehicle position in the autopilot's own local frame, m (``position_ned_m`` is in the
+    fleet frame)."""
+    local_origin: Geodetic | None = None
+    """Origin of the autopilot's local frame (GPS_GLOBAL_ORIGIN); None until reported."""
+    home: Geodetic | None = None
+    """The autopilot's home (HOME_POSITION); None until reported."""
+    global_position: Geodetic | None = None
+    """The autopilot's global position estimate (GLOBAL_POSITION_INT); None until reported."""
+    gps_fix_type: int = 0
+    """GPS_RAW_INT fix type (0 none, 1 no fix, 2 2D, 3 3D, 4 DGPS, 5/6 RTK)."""
+    origin_changes: int = 0
+    """Times the GPS origin moved after it was first reported (estimator resets)."""
+    frame_messages_rejected: int = 0
+    """Origin, home or global-position messages dropped as malformed or out of range."""
 
 
 class AutopilotError(RuntimeError):
@@ -253,6 +280,9 @@ class AutopilotLink:
         self.latency = LinkLatency()
         self.clock = AutopilotClock()
         self._latency_lock = threading.Lock()
+        # Replaced whole (never mutated), so a sample handler reads one consistent transform.
+        self._frame: FrameTransform = IDENTITY
+        self._fleet_origin: Geodetic | None = None
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -392,6 +422,44 @@ class AutopilotLink:
         s = self.state
         return s.connected and s.health_ok and math.isfinite(s.position_ned_m[0])
 
+    # --- frames --------------------------------------------------------------------------------
+
+    @property
+    def frame(self) -> FrameTransform:
+        """Local frame -> fleet frame, as used for ``state`` and the setpoints."""
+        return self._frame
+
+    def set_frame(
+        self,
+        fleet_origin: Geodetic | None,
+        altitude: AltitudeReference = AltitudeReference.TAKE_OFF,
+    ) -> FrameTransform:
+        """Fly in the fleet frame around ``fleet_origin`` (None: the autopilot's local frame is
+        the fleet frame). With ``TAKE_OFF`` altitudes the vehicle must be on the ground: where
+        it stands is the fleet frame's down 0. Raises ``ValueError`` when the autopilot has
+        reported no GPS origin or (``TAKE_OFF``) no local position."""
+        if fleet_origin is None:
+            self._fleet_origin = None
+            self._frame = IDENTITY
+            return self._frame
+        origin = self.state.local_origin
+        if origin is None:
+            raise ValueError("the autopilot has reported no GPS origin (GPS_GLOBAL_ORIGIN)")
+        ground: float | None = None
+        if altitude == AltitudeReference.TAKE_OFF:
+            ground = self.state.local_position_ned_m[2]
+            if not math.isfinite(ground):
+                raise ValueError("the autopilot has reported no local position")
+        self._fleet_origin = fleet_origin
+        self._frame = FrameTransform(origin, fleet_origin, ground)
+        self._refresh_position()
+        return self._frame
+
+    def _refresh_position(self) -> None:
+        local = self.state.local_position_ned_m
+        if math.isfinite(local[0]):
+            self.state.position_ned_m = self._frame.position_to_fleet(local)
+
     # --- actions -------------------------------------------------------------------------------
 
     async def arm(self) -> None:
@@ -485,9 +553,9 @@ class AutopilotLink:
         acceleration_ned_m_s2: Iterable[float],
         yaw_rad: float,
     ) -> None:
-        """Position (m), velocity (m/s) and acceleration (m/s^2) feed-forward in world NED,
-        and heading ``yaw_rad`` (rad). Raises ``ValueError`` for non-finite input (nothing is
-        sent) and ``AutopilotError`` if the link is down."""
+        """Position (m), velocity (m/s) and acceleration (m/s^2) feed-forward in the fleet
+        frame's NED, and heading ``yaw_rad`` (rad). Raises ``ValueError`` for non-finite input
+        (nothing is sent) and ``AutopilotError`` if the link is down."""
         offboard = self._require_open("send_trajectory_setpoint", self._offboard)
         try:
             p = _finite("position_ned_m", position_ned_m, 3)
@@ -498,6 +566,12 @@ class AutopilotLink:
             self.state.setpoints_rejected += 1
             raise
         self._require_connected("send_trajectory_setpoint")
+        frame = self._frame
+        if not frame.identity:
+            p = frame.position_to_local((p[0], p[1], p[2]))
+            v = frame.vector_to_local((v[0], v[1], v[2]))
+            a = frame.vector_to_local((a[0], a[1], a[2]))
+            yaw_deg = math.degrees(frame.yaw_to_local(math.radians(yaw_deg)))
         self._call_now(
             "send_trajectory_setpoint",
             lambda plugin: plugin.set_position_velocity_acceleration_ned(
@@ -511,7 +585,8 @@ class AutopilotLink:
     async def send_attitude_setpoint(
         self, roll_rad: float, pitch_rad: float, yaw_rad: float, thrust: float
     ) -> None:
-        """Attitude (ZYX Euler, rad) and collective ``thrust`` (0..1, normalized)."""
+        """Attitude (ZYX Euler, rad; yaw in the fleet frame) and collective ``thrust`` (0..1,
+        normalized)."""
         offboard = self._require_open("send_attitude_setpoint", self._offboard)
         try:
             r, p, y = (
@@ -523,6 +598,8 @@ class AutopilotLink:
         except ValueError:
             self.state.setpoints_rejected += 1
             raise
+        if not self._frame.identity:
+            y = math.degrees(self._frame.yaw_to_local(math.radians(y)))
         self._require_connected("send_attitude_setpoint")
         self._call_now(
             "send_attitude_setpoint",
@@ -690,10 +767,17 @@ class AutopilotLink:
             LOAD_MESSAGE, self._on_sdk_thread("load", self._on_load_message)
         )
         self._sdk_subscriptions.append((direct_plugin.unsubscribe_message, handle))
-        handle = direct_plugin.subscribe_message(
-            "TIMESYNC", self._on_sdk_thread("timesync", self._on_timesync)
-        )
-        self._sdk_subscriptions.append((direct_plugin.unsubscribe_message, handle))
+        for message_name, message_handler in (
+            ("TIMESYNC", self._on_timesync),
+            ("GPS_GLOBAL_ORIGIN", self._on_gps_global_origin),
+            ("HOME_POSITION", self._on_home_position),
+            ("GPS_RAW_INT", self._on_gps_raw),
+            ("GLOBAL_POSITION_INT", self._on_global_position),
+        ):
+            handle = direct_plugin.subscribe_message(
+                message_name, self._on_sdk_thread(message_name.lower(), message_handler)
+            )
+            self._sdk_subscriptions.append((direct_plugin.unsubscribe_message, handle))
         self._tasks.append(loop.create_task(self._probe_latency(), name="autopilot-latency"))
 
     async def _probe_latency(self) -> None:
@@ -704,6 +788,7 @@ class AutopilotLink:
         if plugin is None:
             return
         next_heartbeat_request = 0.0
+        next_origin_request = 0.0
         while True:
             await asyncio.sleep(PROBE_PERIOD_S)
             now_ns = time.monotonic_ns()
@@ -715,6 +800,12 @@ class AutopilotLink:
             if time.monotonic() >= next_heartbeat_request:
                 next_heartbeat_request = time.monotonic() + HEARTBEAT_REQUEST_PERIOD_S
                 self._request_heartbeat_rate(plugin)
+            if time.monotonic() >= next_origin_request:
+                next_origin_request = time.monotonic() + ORIGIN_REQUEST_PERIOD_S
+                if self.state.local_origin is None:
+                    self._send_command_long(plugin, _MAV_CMD_REQUEST_MESSAGE, _GPS_GLOBAL_ORIGIN_ID)
+                if self.state.home is None:
+                    self._send_command_long(plugin, _MAV_CMD_REQUEST_MESSAGE, _HOME_POSITION_ID)
             with self._latency_lock:
                 ts1 = self.latency.request(now_ns)
             fields = {"tc1": 0, "ts1": ts1, "target_system": self._system_id, "target_component": 1}
@@ -779,8 +870,13 @@ class AutopilotLink:
     def _on_position(self, pv: Any) -> None:
         s = self.state
         now_mono = time.monotonic()
-        s.position_ned_m = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
-        s.velocity_ned_m_s = (pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s)
+        frame = self._frame
+        local = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+        s.local_position_ned_m = local
+        s.position_ned_m = frame.position_to_fleet(local)
+        s.velocity_ned_m_s = frame.vector_to_fleet(
+            (pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s)
+        )
         s.position_received_monotonic_s = now_mono
         load = s.load
         if load is not None and now_mono - load.received_monotonic_s < LOAD_FRESH_S:
@@ -791,7 +887,7 @@ class AutopilotLink:
             self.on_position_sample()
 
     def _on_quaternion(self, q: Any) -> None:
-        self.state.quaternion_wxyz = (q.w, q.x, q.y, q.z)
+        self.state.quaternion_wxyz = self._frame.quaternion_to_fleet((q.w, q.x, q.y, q.z))
 
     def _on_angular_velocity(self, w: Any) -> None:
         self.state.rates_frd_rad_s = (w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s)
@@ -834,13 +930,21 @@ class AutopilotLink:
         self.state.health_ok = bool(health.is_local_position_ok and health.is_armable)
 
     def _request_heartbeat_rate(self, plugin: Any) -> None:
+        # HEARTBEAT (message 0) every 1e6 / rate us.
+        self._send_command_long(plugin, _MAV_CMD_SET_MESSAGE_INTERVAL, 0.0, 1e6 / HEARTBEAT_RATE_HZ)
+
+    def _send_command_long(
+        self, plugin: Any, command: int, param1: float, param2: float = 0.0
+    ) -> None:
+        """A COMMAND_LONG, fire and forget: its answer goes to MAVSDK, which did not ask (fine);
+        a lost one is sent again by the caller's loop."""
         fields = {
             "target_system": self._system_id,
             "target_component": 1,
-            "command": _MAV_CMD_SET_MESSAGE_INTERVAL,
+            "command": command,
             "confirmation": 0,
-            "param1": 0.0,  # HEARTBEAT
-            "param2": 1e6 / HEARTBEAT_RATE_HZ,  # interval, us
+            "param1": float(param1),
+            "param2": float(param2),
             "param3": 0.0,
             "param4": 0.0,
             "param5": 0.0,
@@ -854,9 +958,9 @@ class AutopilotLink:
             fields_json=json.dumps(fields),
         )
         try:
-            plugin.send_message(message)  # its answer goes to MAVSDK, which did not ask: fine
+            plugin.send_message(message)
         except Exception as error:
-            log.debug("HEARTBEAT rate request not sent: %s", error)
+            log.debug("command %d not sent: %s", command, error)
 
     def _on_timesync(self, message: Any) -> None:
         if message.system_id != self._system_id:
@@ -899,17 +1003,91 @@ class AutopilotLink:
         def get(name: str) -> float:
             return values[_LOAD_INDEX[name]]
 
+        frame = self._frame
         self.state.load = LoadState(
             angles_rad=(get("phi_rad"), get("theta_rad")),
             rates_rad_s=(get("phi_rate_rad_s"), get("theta_rate_rad_s")),
-            position_ned_m=(get("north_m"), get("east_m"), get("down_m")),
-            velocity_ned_m_s=(get("v_north_m_s"), get("v_east_m_s"), get("v_down_m_s")),
+            position_ned_m=frame.position_to_fleet((get("north_m"), get("east_m"), get("down_m"))),
+            velocity_ned_m_s=frame.vector_to_fleet(
+                (get("v_north_m_s"), get("v_east_m_s"), get("v_down_m_s"))
+            ),
             taut=get("taut") >= 0.5,
             sample_unix_s=sample_unix_s,
             received_monotonic_s=received,
         )
         if self.on_load_sample is not None:
             self.on_load_sample()
+
+    def _geodetic(self, message: Any, lat: str, lon: str, alt: str) -> Geodetic | None:
+        """A geodetic point from a message of this autopilot (degE7, degE7, mm), or None:
+        another system's, unset (0, 0: how autopilots without one fill it) or invalid."""
+        if message.system_id != self._system_id:
+            return None
+        fields = json.loads(message.fields_json)
+        try:
+            lat_e7, lon_e7, alt_mm = int(fields[lat]), int(fields[lon]), int(fields[alt])
+        except (KeyError, TypeError, ValueError):
+            self.state.frame_messages_rejected += 1
+            return None
+        if lat_e7 == 0 and lon_e7 == 0:
+            return None
+        try:
+            return Geodetic(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+        except ValueError:
+            self.state.frame_messages_rejected += 1
+            return None
+
+    def _on_gps_global_origin(self, message: Any) -> None:
+        origin = self._geodetic(message, "latitude", "longitude", "altitude")
+        if origin is None:
+            return
+        previous = self.state.local_origin
+        if previous is not None and _same_point(previous, origin):
+            return
+        self.state.local_origin = origin
+        if previous is None:
+            log.info("autopilot GPS origin %s", origin.describe())
+            return
+        self.state.origin_changes += 1
+        fleet_origin = self._fleet_origin
+        if fleet_origin is not None:
+            # The estimator moved its origin: the same fleet frame over the new local frame,
+            # whose down is referred to the new origin's altitude.
+            ground = self._frame.ground_down_m
+            if ground is not None:
+                ground += origin.altitude_m - previous.altitude_m
+            self._frame = FrameTransform(origin, fleet_origin, ground)
+        log.warning(
+            "autopilot GPS origin moved from %s to %s (an estimator reset)",
+            previous.describe(),
+            origin.describe(),
+        )
+
+    def _on_home_position(self, message: Any) -> None:
+        home = self._geodetic(message, "latitude", "longitude", "altitude")
+        if home is not None:
+            self.state.home = home
+
+    def _on_global_position(self, message: Any) -> None:
+        position = self._geodetic(message, "lat", "lon", "alt")
+        if position is not None:
+            self.state.global_position = position
+
+    def _on_gps_raw(self, message: Any) -> None:
+        if message.system_id != self._system_id:
+            return
+        fix = json.loads(message.fields_json).get("fix_type")
+        if type(fix) is int and 0 <= fix <= 8:
+            self.state.gps_fix_type = fix
+
+
+def _same_point(a: Geodetic, b: Geodetic) -> bool:
+    """Equal to the message's resolution (1e-7 deg, about 1 cm; 1 mm)."""
+    return (
+        abs(a.latitude_deg - b.latitude_deg) < 0.5e-7
+        and abs(a.longitude_deg - b.longitude_deg) < 0.5e-7
+        and abs(a.altitude_m - b.altitude_m) < 0.5e-3
+    )
 
 
 async def _bounded(factory: Callable[[], Awaitable[None]], timeout_s: float, name: str) -> None:

@@ -288,7 +288,9 @@ PAYLOADS = st.one_of(
         _frame_json,
         st.sampled_from(list(MessageType)),
         JSON_VALUES,
-        st.sampled_from([SCHEMA_VERSION, SCHEMA_VERSION, 0, 2, 255]),
+        st.sampled_from(
+            [SCHEMA_VERSION, SCHEMA_VERSION, 0, SCHEMA_VERSION - 1, SCHEMA_VERSION + 1, 255]
+        ),
     ),
 )
 

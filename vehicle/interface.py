@@ -7,6 +7,15 @@ message type (1 byte). Telemetry, sent at 50 Hz and more, is a fixed ``struct`` 
 low-rate messages (status, commands, replies, trajectories) are UTF-8 JSON bodies with a
 strict schema. Decoding never trusts its input: a malformed payload raises ``MessageError``
 naming the field and the rule, and nothing half-decoded escapes.
+
+Frames: every position, velocity and attitude on Zenoh (telemetry, trajectories, consensus
+plans and neighbours, setpoint offsets, the geofence) is in the mission's *fleet frame*
+(``vehicle.frames``): local NED around the fleet origin, which the ground station declares to
+each vehicle with a ``SET_FRAME`` command before anything flies. Until then a vehicle's fleet
+frame is its own autopilot's local frame. Each vehicle converts between its autopilot's local
+frame and the fleet frame in ``vehicle.autopilot``, and reports in ``Status.frame`` what it
+knows of its own frame (GPS origin, home, fix), so the ground station can check the fleet
+before take-off.
 """
 
 from __future__ import annotations
@@ -23,8 +32,16 @@ from typing import Any
 
 import numpy as np
 
+# The fleet frame is part of this contract: the ground station reaches it through here.
+from vehicle.frames import AltitudeReference as AltitudeReference
+from vehicle.frames import FrameMode as FrameMode
+from vehicle.frames import FrameTransform as FrameTransform
+from vehicle.frames import Geodetic as Geodetic
+from vehicle.frames import distance_m as distance_m
+
 MAGIC = b"LL"
-SCHEMA_VERSION = 1
+# 2: positions are in the fleet frame; SET_FRAME; Status.frame.
+SCHEMA_VERSION = 2
 MAX_TRAJECTORY_SAMPLES = 200_000
 MAX_TRAJECTORY_SEGMENTS = 10_000
 MAX_POLYNOMIAL_DEGREE = 15
@@ -176,6 +193,7 @@ class CommandKind(enum.Enum):
     ABORT = "abort"
     START_CONSENSUS = "start_consensus"
     START_OFFSETS = "start_offsets"
+    SET_FRAME = "set_frame"
 
 
 # --- limits (the vehicle enforces them; planners plan within them) ------------------------
@@ -183,8 +201,8 @@ class CommandKind(enum.Enum):
 
 @dataclass(frozen=True)
 class Limits:
-    """What the vehicle process lets through to the autopilot. Geofence in the local NED frame;
-    altitude is -down."""
+    """What the vehicle process lets through to the autopilot. Geofence in the fleet frame
+    (module docstring); altitude is -down."""
 
     max_speed_m_s: float = 3.0
     max_acceleration_m_s2: float = 5.0
@@ -422,6 +440,115 @@ def _enum(name: str, kind: type[enum.IntEnum], value: int) -> Any:
 # --- status, heartbeat, replies (JSON) --------------------------------------------------------
 
 
+# --- frames ----------------------------------------------------------------------------------
+
+OWN_FRAME = "own"
+"""``FrameStatus.mode`` of a vehicle told no fleet frame yet: its own local frame."""
+FRAME_STATUS_MODES = (OWN_FRAME, *(m.value for m in FrameMode))
+MAX_GPS_FIX_TYPE = 8  # MAVLink GPS_FIX_TYPE: 0 none, 1 no fix, 2 2D, 3 3D, ... 6 RTK fixed, 8 PPP
+
+
+def geodetic_from_json(name: str, value: object) -> Geodetic:
+    """``[latitude_deg, longitude_deg, altitude_m]``."""
+    if not isinstance(value, list) or len(value) != 3:
+        raise MessageError(name, "must be [latitude_deg, longitude_deg, altitude_m]")
+    numbers = [_finite(f"{name}[{i}]", v) for i, v in enumerate(value)]
+    try:
+        return Geodetic(*numbers)
+    except ValueError as error:
+        raise MessageError(name, str(error)) from None
+
+
+def _optional_geodetic(body: dict[str, Any], where: str, key: str) -> Geodetic | None:
+    value = body.get(key)
+    return None if value is None else geodetic_from_json(f"{where}.{key}", value)
+
+
+@dataclass(frozen=True)
+class FleetFrame:
+    """The fleet frame a mission flies in (``SET_FRAME``): ``GPS`` with the fleet ``origin``
+    (every vehicle is placed through its own GPS origin) and its ``altitude`` reference, or
+    ``SHARED`` (motion capture: every vehicle's local frame already is the fleet frame; no
+    origin)."""
+
+    mode: FrameMode
+    origin: Geodetic | None = None
+    altitude: AltitudeReference = AltitudeReference.TAKE_OFF
+
+    def __post_init__(self) -> None:
+        if self.mode == FrameMode.GPS and self.origin is None:
+            raise MessageError("frame.origin", "missing (a gps fleet frame needs its origin)")
+        if self.mode == FrameMode.SHARED and self.origin is not None:
+            raise MessageError("frame.origin", "must be absent for a shared frame")
+
+    def to_json(self) -> dict[str, Any]:
+        body: dict[str, Any] = {"mode": self.mode.value}
+        if self.origin is not None:
+            body["origin"] = self.origin.as_list()
+            body["altitude"] = self.altitude.value
+        return body
+
+    @classmethod
+    def from_json(cls, body: object) -> FleetFrame:
+        if not isinstance(body, dict):
+            raise MessageError("frame", "must be an object")
+        try:
+            mode = FrameMode(body.get("mode"))
+        except ValueError:
+            modes = ", ".join(m.value for m in FrameMode)
+            raise MessageError("frame.mode", f"must be one of {modes}") from None
+        try:
+            altitude = AltitudeReference(body.get("altitude", AltitudeReference.TAKE_OFF.value))
+        except ValueError:
+            references = ", ".join(a.value for a in AltitudeReference)
+            raise MessageError("frame.altitude", f"must be one of {references}") from None
+        return cls(mode, _optional_geodetic(body, "frame", "origin"), altitude)
+
+
+@dataclass(frozen=True)
+class FrameStatus:
+    """What a vehicle knows of its frames. ``mode`` is ``"own"`` until a ``SET_FRAME``, then
+    the fleet frame's mode; ``fleet_origin`` the fleet origin (gps); ``local_origin`` its
+    autopilot's local frame origin (GPS_GLOBAL_ORIGIN), ``home`` its home (HOME_POSITION),
+    ``gps_fix_type`` the GPS fix (GPS_RAW_INT; 3 = 3D); None / 0 while not reported."""
+
+    mode: str = OWN_FRAME
+    fleet_origin: Geodetic | None = None
+    local_origin: Geodetic | None = None
+    home: Geodetic | None = None
+    gps_fix_type: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        body: dict[str, Any] = {"mode": self.mode, "gps_fix_type": self.gps_fix_type}
+        for key in ("fleet_origin", "local_origin", "home"):
+            point = getattr(self, key)
+            if point is not None:
+                body[key] = point.as_list()
+        return body
+
+    @classmethod
+    def from_json(cls, body: object) -> FrameStatus:
+        if not isinstance(body, dict):
+            raise MessageError("status.frame", "must be an object")
+        mode = body.get("mode")
+        if mode not in FRAME_STATUS_MODES:
+            raise MessageError(
+                "status.frame.mode", f"must be one of {', '.join(FRAME_STATUS_MODES)}"
+            )
+        fix = body.get("gps_fix_type", 0)
+        if type(fix) is not int or not 0 <= fix <= MAX_GPS_FIX_TYPE:
+            raise MessageError(
+                "status.frame.gps_fix_type", f"must be an integer in 0..{MAX_GPS_FIX_TYPE}"
+            )
+        return cls(
+            mode=str(mode),
+            fleet_origin=_optional_geodetic(body, "status.frame", "fleet_origin"),
+            local_origin=_optional_geodetic(body, "status.frame", "local_origin"),
+            home=_optional_geodetic(body, "status.frame", "home"),
+            gps_fix_type=fix,
+        )
+
+
 @dataclass(frozen=True)
 class Status:
     """Published on every change of the vehicle's state, and once a second."""
@@ -442,6 +569,7 @@ class Status:
     # lockstep slower than real time (sim_link --speed, PX4_SIM_SPEED_FACTOR, a busy host).
     # NaN (absent on the wire) while unmeasured.
     autopilot_clock_rate: float = math.nan
+    frame: FrameStatus = field(default_factory=FrameStatus)
 
     def encode(self) -> bytes:
         body = {
@@ -457,6 +585,7 @@ class Status:
             "autopilot_url": self.autopilot_url[:_STATUS_MAX_TEXT],
             "consensus": self.consensus[:_STATUS_MAX_TEXT],
             "offsets": self.offsets[:_STATUS_MAX_TEXT],
+            "frame": self.frame.to_json(),
         }
         if math.isfinite(self.autopilot_clock_rate):
             body["autopilot_clock_rate"] = self.autopilot_clock_rate
@@ -512,6 +641,7 @@ class Status:
             consensus=_text("status.consensus", body.get("consensus", "")),
             offsets=_text("status.offsets", body.get("offsets", "")),
             autopilot_clock_rate=float(rate),
+            frame=FrameStatus.from_json(body["frame"]) if "frame" in body else FrameStatus(),
         )
 
 
@@ -1145,7 +1275,7 @@ class Command:
     ``altitude_m`` (TAKEOFF, above the take-off point), ``trajectory`` (LOAD_TRAJECTORY),
     ``trajectory_id`` and ``start_unix_s`` (START_TRAJECTORY: when t = 0 of the trajectory is,
     in Unix time, so several vehicles start together), ``consensus`` (START_CONSENSUS),
-    ``offsets`` (START_OFFSETS).
+    ``offsets`` (START_OFFSETS), ``frame`` (SET_FRAME: the fleet frame; on the ground only).
 
     Trajectory time: a trajectory's ``t_s`` are seconds of the autopilot's clock (the plant's:
     in SITL/HIL lockstep the simulator's, which can run slower or faster than wall time; on
@@ -1163,8 +1293,11 @@ class Command:
     start_unix_s: float | None = None
     consensus: ConsensusPlan | None = None
     offsets: OffsetStreamPlan | None = None
+    frame: FleetFrame | None = None
 
     def __post_init__(self) -> None:
+        if self.kind == CommandKind.SET_FRAME and not isinstance(self.frame, FleetFrame):
+            raise MessageError("command.frame", "missing")
         if self.kind == CommandKind.START_OFFSETS and not isinstance(
             self.offsets, OffsetStreamPlan
         ):
@@ -1195,6 +1328,8 @@ class Command:
             body["consensus"] = self.consensus.to_json()
         if self.offsets is not None:
             body["offsets"] = self.offsets.to_json()
+        if self.frame is not None:
+            body["frame"] = self.frame.to_json()
         return _frame(MessageType.COMMAND, json.dumps(body, allow_nan=False).encode())
 
     @classmethod
@@ -1220,6 +1355,11 @@ class Command:
             if "offsets" not in body:
                 raise MessageError("command.offsets", "missing")
             offsets = OffsetStreamPlan.from_json(body["offsets"])
+        frame = None
+        if kind == CommandKind.SET_FRAME:
+            if "frame" not in body:
+                raise MessageError("command.frame", "missing")
+            frame = FleetFrame.from_json(body["frame"])
         altitude = body.get("altitude_m")
         start = body.get("start_unix_s")
         trajectory_id = body.get("trajectory_id")
@@ -1233,4 +1373,5 @@ class Command:
             start_unix_s=None if start is None else _finite("command.start_unix_s", start),
             consensus=consensus,
             offsets=offsets,
+            frame=frame,
         )

@@ -25,11 +25,15 @@ import numpy as np
 from vehicle.autopilot import LOAD_FRESH_S, AutopilotError, AutopilotLink
 from vehicle.autopilot_clock import TrajectoryClock
 from vehicle.consensus import ConsensusFollower
+from vehicle.frames import FrameMode, FrameTransform, ned_from_geodetic
 from vehicle.interface import (
+    OWN_FRAME,
     Command,
     CommandKind,
     CommandReply,
     ConsensusPlan,
+    FleetFrame,
+    FrameStatus,
     Keys,
     MessageError,
     OffsetStreamPlan,
@@ -55,6 +59,10 @@ OFFBOARD_ATTEMPTS = 3  # entering offboard after take-off
 # host): ARM waits this long for that heartbeat before it calls the vehicle armed.
 ARM_CONFIRM_S = 3.0
 EXIT_GRACE_S = 3.0
+# SET_FRAME: the autopilot's global position and its local position placed through its GPS
+# origin must agree this well, or its origin does not describe its local frame.
+MAX_FRAME_MISMATCH_M = 1.0
+MIN_GPS_FIX_TYPE = 3  # a 3D fix
 AIRBORNE = (
     VehicleMode.TAKING_OFF,
     VehicleMode.HOVER,
@@ -146,6 +154,8 @@ class VehicleNode:
         self.offsets: OffsetStream | None = None
         self.offsets_state = ""
         self._offsets_counted: dict[str, int] = {}
+        self.frame_mode = OWN_FRAME
+        self._frame_in_use = autopilot.frame
         self.counters = {
             "rejected_inputs": 0,
             "clamped_setpoints": 0,
@@ -645,6 +655,9 @@ class VehicleNode:
         if kind == CommandKind.START_OFFSETS:
             assert command.offsets is not None
             return self._start_offsets(command.offsets)
+        if kind == CommandKind.SET_FRAME:
+            assert command.frame is not None
+            return self._set_frame(command.frame)
         if kind == CommandKind.START_TRAJECTORY:
             assert command.trajectory_id is not None and command.start_unix_s is not None
             trajectory = self.trajectories.get(command.trajectory_id)
@@ -674,6 +687,66 @@ class VehicleNode:
             self._set_mode(VehicleMode.TRACKING, f"tracking {trajectory.trajectory_id}")
             return ""
         return f"unsupported command {kind.value}"
+
+    def _set_frame(self, frame: FleetFrame) -> str:
+        """Fly in ``frame`` from now on; '' or why not (nothing changes then)."""
+        if self.mode != VehicleMode.IDLE:
+            # Positions would jump under a loaded trajectory or a hold point.
+            return (
+                "set_frame needs the vehicle on the ground and disarmed (IDLE), it is "
+                f"{self.mode.name}"
+            )
+        if frame.mode == FrameMode.SHARED:
+            self._frame_changed(frame, self.autopilot.set_frame(None))
+            return ""
+        assert frame.origin is not None
+        state = self.autopilot.state
+        if state.local_origin is None:
+            return (
+                "the autopilot has reported no GPS origin (GPS_GLOBAL_ORIGIN) yet: wait for its "
+                'GPS fix and estimator, or, for motion capture, declare frame = "shared"'
+            )
+        if state.gps_fix_type < MIN_GPS_FIX_TYPE:
+            return (
+                f"GPS fix type {state.gps_fix_type}, needs {MIN_GPS_FIX_TYPE} (a 3D fix): wait "
+                "for the fix"
+            )
+        transform = FrameTransform(state.local_origin, frame.origin)
+        local = state.local_position_ned_m
+        if not all(math.isfinite(v) for v in local):
+            return "no local position from the autopilot yet"
+        position = transform.position_to_fleet(local)
+        if state.global_position is not None:
+            from_global = ned_from_geodetic(frame.origin, state.global_position)
+            mismatch = math.dist(position[:2], from_global[:2])
+            if mismatch > MAX_FRAME_MISMATCH_M:
+                return (
+                    f"the autopilot's GPS origin {state.local_origin.describe()} does not describe "
+                    f"its local frame: its global position is {mismatch:.2f} m from its local one "
+                    f"(more than {MAX_FRAME_MISMATCH_M} m); its estimator may have reset"
+                )
+        limits = self.config.limits
+        north, east = position[0], position[1]
+        if not (
+            limits.north_min_m <= north <= limits.north_max_m
+            and limits.east_min_m <= east <= limits.east_max_m
+        ):
+            return (
+                f"the vehicle stands at north {north:.1f} m, east {east:.1f} m of the fleet origin "
+                f"{frame.origin.describe()}, outside the geofence (north {limits.north_min_m:g}.."
+                f"{limits.north_max_m:g} m, east {limits.east_min_m:g}..{limits.east_max_m:g} m): "
+                "check the fleet origin and this vehicle's GPS"
+            )
+        self._frame_changed(frame, self.autopilot.set_frame(frame.origin, frame.altitude))
+        return ""
+
+    def _frame_changed(self, frame: FleetFrame, transform: FrameTransform) -> None:
+        if transform != self._frame_in_use:
+            # Trajectories loaded before were planned in the frame before.
+            self.trajectories.clear()
+            self.reference = np.full(3, np.nan)
+            self._frame_in_use = transform
+        self.frame_mode = frame.mode.value
 
     # --- messages ------------------------------------------------------------------------------
 
@@ -734,12 +807,27 @@ class VehicleNode:
             loaded_trajectories=tuple(self.trajectories),
             counters=dict(self.counters)
             | self._latency_counters()
-            | {"autopilot_clock_resets": self.autopilot.clock.resets},
+            | {
+                "autopilot_clock_resets": self.autopilot.clock.resets,
+                "gps_origin_changes": self.autopilot.state.origin_changes,
+                "frame_messages_rejected": self.autopilot.state.frame_messages_rejected,
+            },
             autopilot_connected=self.autopilot.state.connected,
             autopilot_url=self.config.autopilot_url,
             consensus=self.consensus_state,
             offsets=self.offsets_state,
             autopilot_clock_rate=self._clock_rate(),
+            frame=self._frame_status(),
+        )
+
+    def _frame_status(self) -> FrameStatus:
+        state = self.autopilot.state
+        return FrameStatus(
+            mode=self.frame_mode,
+            fleet_origin=self.autopilot.frame.fleet_origin,
+            local_origin=state.local_origin,
+            home=state.home,
+            gps_fix_type=state.gps_fix_type,
         )
 
     def _clock_rate(self) -> float:

@@ -16,10 +16,24 @@ def sync_errors(
 ) -> tuple[np.ndarray, np.ndarray]:
     """|p_i(t) - (p_0(t) + d_i)| at the follower's sample times that the leader's samples
     cover (the leader's position interpolated linearly in time). Returns (times, errors)."""
+    times, error = sync_error_vectors(
+        follower_t_s, follower_ned_m, leader_t_s, leader_ned_m, offset_ned_m
+    )
+    return times, np.linalg.norm(error, axis=1)
+
+
+def sync_error_vectors(
+    follower_t_s: np.ndarray,
+    follower_ned_m: np.ndarray,
+    leader_t_s: np.ndarray,
+    leader_ned_m: np.ndarray,
+    offset_ned_m: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``sync_errors`` as NED vectors: (times, (N, 3) errors)."""
     follower_t_s = np.asarray(follower_t_s, dtype=float)
     leader_t_s = np.asarray(leader_t_s, dtype=float)
     if len(leader_t_s) < 2 or len(follower_t_s) == 0:
-        return np.zeros(0), np.zeros(0)
+        return np.zeros(0), np.zeros((0, 3))
     order = np.argsort(leader_t_s)
     leader_t_s = leader_t_s[order]
     leader_ned_m = np.asarray(leader_ned_m, dtype=float)[order]
@@ -29,7 +43,7 @@ def sync_errors(
         [np.interp(times, leader_t_s, leader_ned_m[:, axis]) for axis in range(3)]
     )
     error = np.asarray(follower_ned_m, dtype=float)[covered] - leader_at - np.asarray(offset_ned_m)
-    return times, np.linalg.norm(error, axis=1)
+    return times, error
 
 
 def min_separation(

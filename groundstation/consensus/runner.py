@@ -19,7 +19,12 @@ from typing import Any
 import numpy as np
 
 from groundstation.consensus.leader import VirtualLeader
-from groundstation.consensus.metrics import min_separation, payload_swing_rad, sync_errors
+from groundstation.consensus.metrics import (
+    min_separation,
+    payload_swing_rad,
+    sync_error_vectors,
+    sync_errors,
+)
 from groundstation.consensus.spec import ConsensusSpec
 from groundstation.fleet import Fleet, FleetError
 from groundstation.link import FleetLink
@@ -192,6 +197,10 @@ def run_consensus_mission(
         progress.phase = "waiting for vehicles"
         fleet.wait_present(discovery_timeout_s)
         fleet.wait_mode([VehicleMode.IDLE], 30.0, "every vehicle ready on the ground (IDLE)")
+        progress.phase = f"fleet frame ({mission.fleet.frame.value})"
+        frame_summary = fleet.establish_frame(
+            mission.fleet.frame, mission.fleet.origin, mission.fleet.altitude
+        )
         first = time.time()
         # The leader's hover point: the physical leader's own, or (virtual) the first
         # follower's less its offset. Planned on the ground, moved to where it really is.
@@ -220,10 +229,12 @@ def run_consensus_mission(
         progress.phase = f"take-off to {mission.trajectory.altitude_m:.1f} m"
         fleet.take_off(mission.trajectory.altitude_m)
         progress.phase = "waiting for the load to settle"
+        formed_up: dict[str, float] = {}
         if shared:
             _square_up_ring(mission, link, fleet, ids)
             unsettled = _wait_payload_settled(link, ids)
         else:
+            formed_up = _form_up(link, fleet, ids, anchor, spec.offsets_ned_m)
             unsettled = [] if wait_loads_settled(link, ids) == [] else ["loads"]
         progress.phase = "consensus set-up"
         move_duration = trajectory.duration_s
@@ -314,6 +325,7 @@ def run_consensus_mission(
             **_consensus_summary(
                 mission, link, virtual, start, move_end, consensus_end, first, landed
             ),
+            "frame": frame_summary | {"formed_up_m": formed_up},
         }
         if shared:
             summary.update(_payload_summary(mission, link, ids, start, move_end, predicted))
@@ -369,6 +381,54 @@ PAYLOAD_SETTLE_TIMEOUT_S = 60.0
 
 
 RING_MOVE_S = 4.0
+# A vehicle hovering further than this from its formation slot flies there before the start.
+FORM_UP_THRESHOLD_M = 0.1
+FORM_UP_MOVE_S = 4.0
+
+
+def _form_up(
+    link: FleetLink,
+    fleet: Fleet,
+    ids: list[int],
+    anchor: int,
+    offsets_ned_m: dict[int, tuple[float, float, float]],
+) -> dict[str, float]:
+    """Fly every vehicle from where its take-off ended to its formation slot (the anchor's
+    hover point less its offset, plus the vehicle's), so the consensus starts in formation.
+    On a GPS fleet each vehicle's fleet position carries its GPS origin's error (SIH: 0.2-0.3 m
+    per axis) and its take-off's drift, so the vehicles hover that far off their slots; with
+    one shared frame they are already there. Returns each moved vehicle's distance (m) by id."""
+    from groundstation.planning.cubic import cubic_chain
+
+    def hover_point(i: int) -> np.ndarray:
+        record = link.latest(i)
+        if record is None:
+            raise FleetError(f"vehicle {i}: no telemetry")
+        point = np.array(record.telemetry.reference_position_ned_m, dtype=float)
+        if not np.all(np.isfinite(point)):
+            point = np.array(record.telemetry.position_ned_m, dtype=float)
+        return point
+
+    def offset(i: int) -> np.ndarray:
+        return np.array(offsets_ned_m.get(i, (0.0, 0.0, 0.0)))
+
+    leader_point = hover_point(anchor) - offset(anchor)
+    moves: dict[int, Trajectory] = {}
+    distances: dict[str, float] = {}
+    for i in ids:
+        here = hover_point(i)
+        slot = leader_point + offset(i)
+        distance = float(np.linalg.norm(slot - here))
+        if distance > FORM_UP_THRESHOLD_M:
+            moves[i] = cubic_chain(here, [slot], FORM_UP_MOVE_S, trajectory_id=f"form-up-v{i}")
+            distances[str(i)] = round(distance, 3)
+    if moves:
+        mover = Fleet(link, list(moves), fleet.command_timeout_s)
+        mover.upload(moves)
+        mover.start_together({i: t.trajectory_id for i, t in moves.items()}, lead_s=0.5)
+        time.sleep(FORM_UP_MOVE_S + 0.5 + 0.5 * len(moves))
+        mover.wait_mode([VehicleMode.HOVER], 10.0, "every vehicle hovering in its formation slot")
+    return distances
 
 
 def _square_up_ring(mission: Mission, link: FleetLink, fleet: Fleet, ids: list[int]) -> None:
@@ -522,10 +582,20 @@ def _consensus_summary(
             row["parent"] = spec.parents[i]
             t, p = tracks[i]
             window = (t >= start) & (t <= consensus_end)
-            times, errors = sync_errors(
+            times, vectors = sync_error_vectors(
                 t[window], p[window], leader_t, leader_p, np.array(spec.offsets_ned_m[i])
             )
-            late = errors[times >= start + SYNC_SETTLE_S]
+            errors = np.linalg.norm(vectors, axis=1)
+            after = times >= start + SYNC_SETTLE_S
+            late = errors[after]
+            if after.any():
+                # What of it is horizontal (GPS, consensus) and vertical (altitude estimates).
+                row["sync_error_max_after_3s_horizontal_m"] = rounded(
+                    float(np.linalg.norm(vectors[after, :2], axis=1).max()), 4
+                )
+                row["sync_error_max_after_3s_vertical_m"] = rounded(
+                    float(np.abs(vectors[after, 2]).max()), 4
+                )
             row["sync_error_rms_m"] = (
                 rounded(float(np.sqrt(np.mean(errors**2))), 4) if len(errors) else None
             )

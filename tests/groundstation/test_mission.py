@@ -86,6 +86,34 @@ def test_shipped_missions_load() -> None:
             "plant.controller",
             "cascade, lead-lag, fl, adaptive-fl",
         ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\nframe = 'mocap'\n",
+            "fleet.frame",
+            "must be one of gps, shared",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\nframe = 'shared'\n"
+            "origin = [47.0, 8.0, 400.0]\n",
+            "fleet.origin",
+            "only a gps fleet frame has an origin",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\n"
+            "origin = [47.0, 8.0]\n",
+            "fleet.origin",
+            "[latitude_deg, longitude_deg, altitude_m AMSL]",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\n"
+            "origin = [47.0, 190.0, 400.0]\n",
+            "fleet.origin",
+            "longitude_deg must be in [-180, 180]",
+        ),
+        (
+            "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\nspacing = 2\n",
+            "fleet.spacing",
+            "unknown key",
+        ),
     ],
 )
 def test_bad_missions_name_file_field_and_rule(
@@ -98,6 +126,23 @@ def test_bad_missions_name_file_field_and_rule(
     message = str(error.value)
     assert message.startswith(str(path))
     assert field in message and rule in message, message
+
+
+def test_the_fleet_frame_defaults_to_gps_around_the_first_vehicles_home(tmp_path: Path) -> None:
+    from vehicle.interface import FrameMode, Geodetic
+
+    assert load_mission("consensus").fleet.frame == FrameMode.GPS
+    assert load_mission("consensus").fleet.origin is None
+    path = tmp_path / "field.toml"
+    path.write_text(
+        "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\n"
+        "origin = [47.3977, 8.5456, 488.5]\n"
+    )
+    assert load_mission(str(path)).fleet.origin == Geodetic(47.3977, 8.5456, 488.5)
+    path.write_text(
+        "name = 'x'\n[trajectory]\nwaypoints_ned_m = [[1,0,0]]\n[fleet]\nframe = 'shared'\n"
+    )
+    assert load_mission(str(path)).fleet.frame == FrameMode.SHARED
 
 
 def test_bad_command_line_overrides_are_named_as_options(tmp_path: Path) -> None:

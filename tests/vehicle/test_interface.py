@@ -26,6 +26,10 @@ from vehicle.interface import (
     CommandKind,
     CommandReply,
     ConsensusPlan,
+    FleetFrame,
+    FrameMode,
+    FrameStatus,
+    Geodetic,
     Heartbeat,
     Keys,
     MessageError,
@@ -129,6 +133,8 @@ def command_of(kind: CommandKind) -> Command:
         return Command(kind, consensus=plan)
     if kind == CommandKind.START_OFFSETS:
         return Command(kind, offsets=OffsetStreamPlan("lspi", 2.0, 0.2))
+    if kind == CommandKind.SET_FRAME:
+        return Command(kind, frame=FleetFrame(FrameMode.GPS, Geodetic(47.397742, 8.545594, 488.0)))
     return Command(kind)
 
 
@@ -208,6 +214,7 @@ def assert_commands_equal(a: Command, b: Command) -> None:
         assert b.consensus is None
     else:
         assert b.consensus is not None and a.consensus.to_json() == b.consensus.to_json()
+    assert a.frame == b.frame
 
 
 # --- round trips --------------------------------------------------------------------------------
@@ -1285,3 +1292,65 @@ def test_zenoh_settings_are_checked_before_a_session_opens(tmp_path) -> None:
     problem = zenoh_settings_problem(None, [], ["127.0.0.1:7447"])
     assert problem.startswith("--zenoh-connect '127.0.0.1:7447'") and "PROTOCOL/ADDRESS" in problem
     assert zenoh_settings_problem(None, ["tcp/"], []).startswith("--zenoh-listen")
+
+
+# --- frames -------------------------------------------------------------------------------
+
+
+def test_a_shared_fleet_frame_round_trips_without_an_origin() -> None:
+    command = Command(CommandKind.SET_FRAME, frame=FleetFrame(FrameMode.SHARED))
+    decoded = Command.decode(command.encode())
+    assert decoded.frame == FleetFrame(FrameMode.SHARED)
+
+
+@pytest.mark.parametrize(
+    ("frame_body", "field"),
+    [
+        (None, "command.frame"),
+        ("gps", "frame"),
+        ({"mode": "utm"}, "frame.mode"),
+        ({"mode": "gps"}, "frame.origin"),
+        ({"mode": "shared", "origin": [47.0, 8.0, 400.0]}, "frame.origin"),
+        ({"mode": "gps", "origin": [47.0, 8.0]}, "frame.origin"),
+        ({"mode": "gps", "origin": [95.0, 8.0, 400.0]}, "frame.origin"),
+        ({"mode": "gps", "origin": [47.0, 8.0, "high"]}, "frame.origin[2]"),
+    ],
+)
+def test_set_frame_rejects_bad_frames_naming_the_field(frame_body: object, field: str) -> None:
+    body: dict[str, Any] = {"kind": "set_frame"}
+    if frame_body is not None:
+        body["frame"] = frame_body
+    reject(field, Command.decode, command_payload(body))
+
+
+def test_status_frame_round_trips_and_defaults_to_the_own_frame() -> None:
+    frame = FrameStatus(
+        mode="gps",
+        fleet_origin=Geodetic(47.0, 8.0, 400.0),
+        local_origin=Geodetic(47.00001, 8.00002, 401.5),
+        home=Geodetic(47.00001, 8.00002, 401.5),
+        gps_fix_type=3,
+    )
+    status = make_status()
+    with_frame = Status(**{**status.__dict__, "frame": frame})
+    assert Status.decode(with_frame.encode()).frame == frame
+    body = json.loads(status.encode()[4:])
+    del body["frame"]
+    assert Status.decode(json_frame(MessageType.STATUS, body)).frame == FrameStatus()
+
+
+@pytest.mark.parametrize(
+    ("frame_body", "field"),
+    [
+        ({"mode": "mocap"}, "status.frame.mode"),
+        ({"mode": "own", "gps_fix_type": 9}, "status.frame.gps_fix_type"),
+        ({"mode": "own", "gps_fix_type": 2.5}, "status.frame.gps_fix_type"),
+        ({"mode": "gps", "local_origin": [47.0, 200.0, 0.0]}, "status.frame.local_origin"),
+        ({"mode": "gps", "home": "here"}, "status.frame.home"),
+        ([], "status.frame"),
+    ],
+)
+def test_status_frame_rejects_bad_fields(frame_body: object, field: str) -> None:
+    body = json.loads(make_status().encode()[4:])
+    body["frame"] = frame_body
+    reject(field, Status.decode, json_frame(MessageType.STATUS, body))

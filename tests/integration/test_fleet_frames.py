@@ -1,0 +1,163 @@
+"""The fleet frame through real parts: sim_link giving each vehicle its own local frame (as
+PX4's EKF2 does), vehicle processes converting through their autopilot's GPS origin, and the
+ground station's checks and SET_FRAME over a real Zenoh session."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from groundstation.fleet import Fleet, FleetError
+from groundstation.link import FleetLink, GroundZenohSettings
+from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
+from vehicle.interface import (
+    Command,
+    CommandKind,
+    FleetFrame,
+    FrameMode,
+    Geodetic,
+    Keys,
+    VehicleMode,
+)
+
+pytestmark = [pytest.mark.integration]
+
+SPACING_M = 2.0  # sim_link's default --spacing-m
+
+
+@dataclass
+class Pair:
+    sim: SimLinkProcess
+    link: FleetLink
+    fleet: Fleet
+
+    def mode(self, vehicle_id: int) -> VehicleMode | None:
+        status = self.link.status(vehicle_id)
+        return status.mode if status else None
+
+    def position(self, vehicle_id: int) -> np.ndarray:
+        record = self.link.latest(vehicle_id)
+        assert record is not None, f"vehicle {vehicle_id}: no telemetry"
+        return np.array(record.telemetry.position_ned_m)
+
+
+@pytest.fixture
+def pair_factory(
+    sim_factory: Callable[..., SimLinkProcess],
+) -> Iterator[Callable[[str], Pair]]:
+    started: list[tuple[list[VehicleProcess], FleetLink]] = []
+
+    def start(frames: str) -> Pair:
+        sim = sim_factory("--frames", frames, vehicles=2)
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        link = FleetLink(Keys(), GroundZenohSettings(listen=(endpoint,)))
+        vehicles = [VehicleProcess(i, sim.ports.offboard_remote(i - 1), endpoint) for i in (1, 2)]
+        started.append((vehicles, link))
+        fleet = Fleet(link, [1, 2])
+        fleet.wait_present(60.0)
+        fleet.wait_mode([VehicleMode.IDLE], 30.0, "IDLE")
+        return Pair(sim, link, fleet)
+
+    yield start
+    for vehicles, link in started:
+        codes = [v.stop() for v in vehicles]
+        link.close()
+        assert codes == [0, 0], "\n".join(v.output for v in vehicles)
+
+
+@pytest.mark.timeout(180)
+def test_per_vehicle_frames_are_placed_in_the_fleet_frame_and_flown_there(
+    pair_factory: Callable[[str], Pair],
+) -> None:
+    pair = pair_factory("per-vehicle")
+    link = pair.link
+    # Before the fleet frame: each vehicle reports its own local frame (both about (0, 0)),
+    # with the GPS origin, home and fix it will be placed by.
+    assert wait_until(
+        lambda: all(
+            (s := link.status(i)) is not None and s.frame.local_origin and s.frame.home
+            for i in (1, 2)
+        ),
+        15.0,
+    )
+    for i in (1, 2):
+        assert np.linalg.norm(pair.position(i)[:2]) < 0.05
+        status = link.status(i)
+        assert status is not None and status.frame.mode == "own"
+        assert status.frame.gps_fix_type >= 3
+    frames = {i: s.frame for i in (1, 2) if (s := link.status(i)) is not None}
+    origin_1, origin_2 = frames[1].local_origin, frames[2].local_origin
+    assert origin_1 is not None and origin_2 is not None
+
+    summary = pair.fleet.establish_frame(FrameMode.GPS)
+
+    assert summary["origin_from"] == "vehicle 1 home"
+    assert summary["local_origins_ned_m"]["2"] == pytest.approx([0.0, SPACING_M, 0.0], abs=0.01)
+    # Now both report in the fleet frame: vehicle 2 stands 2 m east of vehicle 1's home.
+    assert wait_until(lambda: abs(pair.position(2)[1] - SPACING_M) < 0.05, 5.0), pair.position(2)
+    assert np.linalg.norm(pair.position(1)[:2]) < 0.05
+    status = link.status(2)
+    assert status is not None and status.frame.mode == "gps"
+    assert status.frame.fleet_origin == frames[1].home
+
+    # A trajectory in the fleet frame flies vehicle 2 where the fleet frame says, not where
+    # its own local frame would put those coordinates.
+    for command in (Command(CommandKind.ARM), Command(CommandKind.TAKEOFF, altitude_m=1.5)):
+        reply = link.send(2, command, 10.0)
+        assert reply.accepted, reply.reason
+    assert wait_until(lambda: pair.mode(2) == VehicleMode.HOVER, 30.0), link.status(2)
+    hover = pair.position(2)
+    assert hover[1] == pytest.approx(SPACING_M, abs=0.1) and hover[2] == pytest.approx(
+        -1.5, abs=0.1
+    )
+    # Refused in the air: the positions would jump under the hold point.
+    reply = link.send(2, Command(CommandKind.SET_FRAME, frame=FleetFrame(FrameMode.SHARED)), 10.0)
+    assert not reply.accepted and "IDLE" in reply.reason
+    assert link.send(2, Command(CommandKind.LAND), 10.0).accepted
+    assert wait_until(lambda: pair.mode(2) == VehicleMode.IDLE, 40.0), link.status(2)
+    # It landed where it took off, 2 m east of the fleet origin (in its own frame, at 0).
+    assert pair.position(2)[1] == pytest.approx(SPACING_M, abs=0.15)
+
+
+@pytest.mark.timeout(120)
+def test_frames_a_vehicle_cannot_justify_are_refused_with_the_reason(
+    pair_factory: Callable[[str], Pair],
+) -> None:
+    pair = pair_factory("per-vehicle")
+    link = pair.link
+    assert wait_until(lambda: (s := link.status(2)) is not None and s.frame.home, 15.0)
+    # A fleet origin 10 km away puts the vehicle outside its geofence.
+    status = link.status(2)
+    assert status is not None and status.frame.home is not None
+    # 0.09 deg of latitude north: about 10 km.
+    far = Geodetic(status.frame.home.latitude_deg + 0.09, status.frame.home.longitude_deg, 488.0)
+    reply = link.send(2, Command(CommandKind.SET_FRAME, frame=FleetFrame(FrameMode.GPS, far)), 10.0)
+    assert not reply.accepted
+    assert "outside the geofence" in reply.reason and "north -10" in reply.reason, reply.reason
+    # A mission declaring one shared (motion-capture) frame over vehicles with their own frames:
+    # the ground station names both vehicles and what to declare instead.
+    with pytest.raises(
+        FleetError, match=r"vehicle 2's local frame starts 2\.00 m from vehicle 1's"
+    ):
+        pair.fleet.establish_frame(FrameMode.SHARED)
+    # Nothing was changed by the refusals.
+    assert all((s := link.status(i)) is not None and s.frame.mode == "own" for i in (1, 2))
+
+
+@pytest.mark.timeout(120)
+def test_a_shared_motion_capture_frame_keeps_the_arena_positions(
+    pair_factory: Callable[[str], Pair],
+) -> None:
+    pair = pair_factory("shared")
+    summary = pair.fleet.establish_frame(FrameMode.SHARED)
+    assert summary == {"mode": "shared"}
+    assert pair.position(2)[1] == pytest.approx(SPACING_M, abs=0.05)
+    assert all((s := pair.link.status(i)) is not None and s.frame.mode == "shared" for i in (1, 2))
+    # A gps fleet frame over the same arena gives the same positions (one GPS origin for all).
+    pair.fleet.establish_frame(FrameMode.GPS)
+    assert pair.position(2)[1] == pytest.approx(SPACING_M, abs=0.05)
+    assert math.hypot(*pair.position(1)[:2]) < 0.05

@@ -1,0 +1,88 @@
+"""Four real PX4 instances (``../shared/px4-sitl`` or ``$LOADLIFT_PX4_DIR``) with their own SIH
+physics, spawned 2 m apart, each with its own local frame (EKF2's origin where it booted), fly
+the consensus mission in the fleet frame through the whole stack."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from groundstation import px4_sitl
+from tests.helpers import wait_until
+from tests.integration.test_launcher import loadlift_processes, marked_env
+
+ROOT = Path(__file__).resolve().parents[2]
+PX4_DIR = Path(os.environ.get(px4_sitl.PX4_DIR_ENV) or px4_sitl.default_px4_dir())
+
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(
+        not (PX4_DIR / "bin" / "px4").is_file(),
+        reason=f"no real PX4 SITL build at {PX4_DIR} (set LOADLIFT_PX4_DIR to one)",
+    ),
+]
+
+SPACING_M = 2.0  # the launcher spawns SIH instance i 2 m * i east of home
+# SIH's GPS is off by 0.2 m (north) and 0.3 m (east) rms per sample (PX4's sensor_gps_sim), and
+# EKF2 takes its origin from the first fixes: each local frame is placed that well.
+ORIGIN_TOLERANCE_M = 1.0
+
+
+@pytest.mark.timeout(420)
+def test_four_sih_vehicles_with_their_own_frames_fly_consensus_in_the_fleet_frame(
+    tmp_path: Path,
+) -> None:
+    before = loadlift_processes()
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "groundstation",
+            "sitl",
+            "--autopilot",
+            "px4-sih",
+            "--px4-dir",
+            str(PX4_DIR),
+            "--mission",
+            "consensus",
+            "--vehicles",
+            "4",
+            "--json",
+            "--logs",
+            str(tmp_path / "logs"),
+        ],
+        cwd=ROOT,
+        env=marked_env(),
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["ok"] is True and summary["autopilot"] == "px4-sih", summary
+    frame = summary["frame"]
+    assert frame["mode"] == "gps" and frame["origin_from"] == "vehicle 1 home", frame
+    # Each vehicle's own local frame starts where it booted: 2 m apart east, as spawned, and
+    # so the fleet frame had real work to do (without it, all four report about (0, 0)).
+    origins = frame["local_origins_ned_m"]
+    for index in range(4):
+        north, east, _down = origins[str(index + 1)]
+        assert math.hypot(north, east - SPACING_M * index) < ORIGIN_TOLERANCE_M, origins
+    assert summary["min_separation_m"] >= 1.0, summary
+    followers = [v for v in summary["vehicles"] if v["role"] == "follower"]
+    assert len(followers) == 3
+    for follower in followers:
+        # Plain PX4 SIH hovering by itself wanders about 0.8 m (north) and 1.5 m (east) peak
+        # to peak over 20 s here (docs/fleet-frames.md); the consensus keeps each follower
+        # within this of its slot on the leader 3 s after the start, in the fleet frame.
+        assert follower["sync_error_max_after_3s_m"] <= 1.0, follower
+        assert follower["consensus"] == "done", follower
+    assert wait_until(lambda: not (loadlift_processes() - before), 10.0), (
+        loadlift_processes() - before
+    )
