@@ -12,7 +12,7 @@ from sim_link.autopilot.controller import ControllerGains
 from sim_link.autopilot.laws import ControllerKind, LawGains, gains_from_dict
 from sim_link.hil import MAX_INSTANCES, HilConfig, SensorNoise
 from sim_link.hil import main as hil_main
-from sim_link.mavlink_endpoint import Home
+from sim_link.mavlink_endpoint import Frames, Home
 from sim_link.physics.params import PRESETS
 from sim_link.physics.shared_payload import SharedPayload
 from sim_link.signing import load_signing_key
@@ -128,6 +128,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--spacing-m", type=float, default=2.0, help="vehicle i starts this far east of vehicle i-1"
+    )
+    parser.add_argument(
+        "--frames",
+        choices=[f.value for f in Frames],
+        default=None,
+        help="local NED frame of each vehicle on MAVLink (default per-vehicle); per-vehicle: "
+        "each vehicle's local NED starts at its spawn point, as PX4's EKF2 does "
+        "(GPS_GLOBAL_ORIGIN says where); shared: one arena frame for all, as motion capture "
+        "(origin at --home)",
     )
     parser.add_argument(
         "--duration-s",
@@ -268,6 +277,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> WorldConfig:
         cog_offset_m=args.cog_offset_m,
         home=Home(lat, lon, alt),
         spacing_m=args.spacing_m,
+        frames=Frames(args.frames or Frames.PER_VEHICLE.value),
         duration_s=args.duration_s,
         remote_host=args.remote_host,
         offboard_remote_port_base=args.offboard_port_base,
@@ -291,6 +301,7 @@ _NOT_WITH_HIL = {
     "fault_port": "faults are injected by the built-in autopilot",
     "mavlink_signing_key": "PX4 signs its own links",
     "events": "the event log is the built-in autopilot's",
+    "frames": "PX4's EKF2 sets each vehicle's local frame",
 }
 
 

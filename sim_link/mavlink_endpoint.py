@@ -10,6 +10,13 @@ The load state is published from a separate component (``LOAD_COMPONENT_ID``, as
 capture system would) as DEBUG_FLOAT_ARRAY named "LOAD" (array_id 1); see ``LOAD_FIELDS``.
 With the adaptive-fl controller the autopilot component also streams its CoG estimate as
 DEBUG_VECT named "COG_EST" (x, y, z = r_G hat, body FRD, m; time_usec = time since boot).
+
+Local frames (``Frames``): the plant runs in one arena NED frame whose origin is ``Home``. With
+``Frames.PER_VEHICLE`` each endpoint's local NED frame starts at the vehicle's spawn point, as
+PX4's EKF2 starts it where the vehicle booted: every local position that leaves (LOCAL_POSITION_NED,
+ODOMETRY, HOME_POSITION x/y/z, the load message) has the origin subtracted, and every one that
+comes in (SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED) has it added. GPS_GLOBAL_ORIGIN
+names the origin's geodetic point. ``Frames.SHARED`` puts every origin at home (motion capture).
 """
 
 from __future__ import annotations
@@ -22,8 +29,9 @@ import struct
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
@@ -66,8 +74,10 @@ LOAD_FIELDS = (
     "cable_length_m",
     "mass_kg",
 )
-"""DEBUG_FLOAT_ARRAY data[0:13] of the load message, in this order (NED, seed's load angles).
-time_usec: Unix time of the sample, as a motion-capture system stamps it."""
+"""DEBUG_FLOAT_ARRAY data[0:13] of the load message, in this order (NED, seed's load angles;
+north/east/down in the vehicle's local frame). time_usec: Unix time of the sample, as a
+motion-capture system stamps it."""
+_LOAD_NORTH = LOAD_FIELDS.index("north_m")
 
 FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 to force (PX4, MAVSDK kill)
 
@@ -96,6 +106,7 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "GLOBAL_POSITION_INT": 50.0,
     "GPS_RAW_INT": 5.0,
     "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 1.0,
     "BATTERY_STATUS": 1.0,
     "SYSTEM_TIME": 1.0,
     "COG_EST": 10.0,  # adaptive-fl only
@@ -111,6 +122,7 @@ GCS_RATES_HZ: dict[str, float] = {
     "GLOBAL_POSITION_INT": 5.0,
     "GPS_RAW_INT": 1.0,
     "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 1.0,
     "BATTERY_STATUS": 0.5,
     "SYSTEM_TIME": 1.0,
     "COG_EST": 10.0,  # adaptive-fl only
@@ -126,6 +138,7 @@ MESSAGE_IDS: dict[str, int] = {
     "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
     "HOME_POSITION": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    "GPS_GLOBAL_ORIGIN": mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
     "SYSTEM_TIME": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
     "LOAD": mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
@@ -150,7 +163,15 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_PREARM_CHECK
 )
 
-EARTH_RADIUS_M = 6_378_137.0
+EARTH_RADIUS_M = 6_371_000.0
+"""PX4's CONSTANTS_RADIUS_OF_EARTH: the sphere of its MapProjection (EKF2, navigator)."""
+
+
+class Frames(Enum):
+    """Where each vehicle's local NED frame starts."""
+
+    PER_VEHICLE = "per-vehicle"  # at its spawn point, as PX4's EKF2 (real GPS fleets)
+    SHARED = "shared"  # at home for all: one arena frame, as motion capture
 
 
 @dataclass(frozen=True)
@@ -168,12 +189,39 @@ class Home:
             raise ValueError(f"home altitude_m must be finite, got {self.altitude_m}")
 
     def to_global(self, north_m: float, east_m: float, down_m: float) -> tuple[float, float, float]:
-        """Flat-earth offset from home: (lat_deg, lon_deg, alt_m AMSL)."""
-        lat = self.latitude_deg + math.degrees(north_m / EARTH_RADIUS_M)
-        lon = self.longitude_deg + math.degrees(
-            east_m / (EARTH_RADIUS_M * math.cos(math.radians(self.latitude_deg)))
-        )
-        return lat, lon, self.altitude_m - down_m
+        """The geodetic point (lat_deg, lon_deg, alt_m AMSL) of a NED offset from home, by
+        PX4's azimuthal-equidistant ``MapProjection::reproject`` on its sphere, so PX4's EKF
+        (which projects GPS back the same way) sees the plant's position exactly."""
+        lat0 = math.radians(self.latitude_deg)
+        lon0 = math.radians(self.longitude_deg)
+        x_rad = north_m / EARTH_RADIUS_M
+        y_rad = east_m / EARTH_RADIUS_M
+        c = math.hypot(x_rad, y_rad)
+        if c > 0.0:
+            sin_c, cos_c = math.sin(c), math.cos(c)
+            lat = math.asin(cos_c * math.sin(lat0) + x_rad * sin_c * math.cos(lat0) / c)
+            lon = lon0 + math.atan2(
+                y_rad * sin_c, c * math.cos(lat0) * cos_c - x_rad * math.sin(lat0) * sin_c
+            )
+        else:
+            lat, lon = lat0, lon0
+        return math.degrees(lat), math.degrees(lon), self.altitude_m - down_m
+
+    def to_local(
+        self, latitude_deg: float, longitude_deg: float, altitude_m: float
+    ) -> tuple[float, float, float]:
+        """The NED offset (north_m, east_m, down_m) of a geodetic point from home: PX4's
+        ``MapProjection::project``, the inverse of ``to_global``."""
+        lat0 = math.radians(self.latitude_deg)
+        lat = math.radians(latitude_deg)
+        d_lon = math.radians(longitude_deg - self.longitude_deg)
+        cos_d_lon = math.cos(d_lon)
+        arg = math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * cos_d_lon
+        c = math.acos(max(-1.0, min(1.0, arg)))
+        k = c / math.sin(c) if abs(c) > 0.0 else 1.0
+        north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * cos_d_lon)
+        east = k * math.cos(lat) * math.sin(d_lon)
+        return north * EARTH_RADIUS_M, east * EARTH_RADIUS_M, self.altitude_m - altitude_m
 
 
 class _Buffer:
@@ -235,11 +283,20 @@ class VehicleEndpoint:
         gcs_remote_port: int = 14550,
         clock: Callable[[], float] = time.time,
         signing_key: bytes | None = None,
+        frames: Frames = Frames.PER_VEHICLE,
     ) -> None:
         self.instance = instance
         self.system_id = instance + 1
         self.autopilot = autopilot
         self.home = home
+        self.frames = frames
+        # Arena NED of where the vehicle is now (its boot point): PX4's home, and with
+        # per-vehicle frames its local origin.
+        self.spawn_ned_m = np.array(autopilot.vehicle.state_vector[dyn.PX : dyn.PX + 3], float)
+        self.local_origin_ned_m = (
+            self.spawn_ned_m.copy() if frames == Frames.PER_VEHICLE else np.zeros(3)
+        )
+        self._origin_set_usec = 0  # since boot; GPS_GLOBAL_ORIGIN's time_usec, as PX4's ref time
         self._wall_clock = clock
         self._out = _Buffer()
         self._encoder = mavlink.MAVLink(self._out, self.system_id, AUTOPILOT_COMPONENT_ID)
@@ -410,6 +467,8 @@ class VehicleEndpoint:
             self._position_target(link, message, t_s)
         elif kind == "SET_ATTITUDE_TARGET":
             self._attitude_target(link, message, t_s)
+        elif kind == "SET_GPS_GLOBAL_ORIGIN":
+            self._set_global_origin(link, message, t_s)
         elif kind == "SETUP_SIGNING":
             self._setup_signing(link, message, t_s)
         elif kind == "PARAM_REQUEST_READ":
@@ -641,8 +700,21 @@ class VehicleEndpoint:
                 return self._reject_setpoint(
                     link, t_s, "MAV_FRAME_BODY_NED takes no position: nothing to control"
                 )
+        else:
+            vector[0:3] += self.local_origin_ned_m  # local to arena (NaN axes stay NaN)
         sp[ctl.SP_POS : ctl.SP_POS + 9] = vector
         self._accept_setpoint(sp, t_s)
+
+    def _set_global_origin(self, link: Link, m: mavlink.MAVLink_message, t_s: float) -> None:
+        """As PX4's EKF2 (``setEkfGlobalOrigin``): the local frame moves to the new origin, the
+        vehicle stays where it is (its local position shifts); PX4 answers GPS_GLOBAL_ORIGIN."""
+        lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
+        if abs(lat) <= 90.0 and abs(lon) <= 180.0 and -12_000.0 < alt < 100_000.0:
+            self.local_origin_ned_m = np.array(self.home.to_local(lat, lon, alt))
+            self._origin_set_usec = int(t_s * 1e6)
+        else:
+            self._warn(link, "origin", f"SET_GPS_GLOBAL_ORIGIN {lat}, {lon}, {alt} invalid", t_s)
+        self._send_named(link, "GPS_GLOBAL_ORIGIN", t_s)
 
     def _attitude_target(self, link: Link, m: mavlink.MAVLink_message, t_s: float) -> None:
         mask = int(m.type_mask)
@@ -862,6 +934,16 @@ class VehicleEndpoint:
     def battery_remaining_fraction(self) -> float:
         return max(0.0, 1.0 - self._battery_used_mah / 2100.0)
 
+    def local_ned_m(self, arena_ned_m: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+        """An arena NED position in this vehicle's local frame (frames are parallel, so
+        velocities need nothing)."""
+        o = self.local_origin_ned_m
+        return (
+            float(arena_ned_m[0] - o[0]),
+            float(arena_ned_m[1] - o[1]),
+            float(arena_ned_m[2] - o[2]),
+        )
+
     def _build(self, name: str, t_s: float) -> mavlink.MAVLink_message | None:
         ap = self.autopilot
         vehicle = ap.vehicle
@@ -901,21 +983,23 @@ class VehicleEndpoint:
                 boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0]
             )
         if name == "LOCAL_POSITION_NED":
+            north, east, down = self.local_ned_m(x[dyn.PX : dyn.PX + 3])
             return mavlink.MAVLink_local_position_ned_message(
-                boot_ms, x[dyn.PX], x[dyn.PY], x[dyn.PZ], x[dyn.VX], x[dyn.VY], x[dyn.VZ]
+                boot_ms, north, east, down, x[dyn.VX], x[dyn.VY], x[dyn.VZ]
             )
         if name == "ODOMETRY":
             R = np.empty((3, 3))
             dyn.rotation_matrix(q, R)
             v_body = R.T @ x[dyn.VX : dyn.VX + 3]
             nan21 = [math.nan] * 21
+            north, east, down = self.local_ned_m(x[dyn.PX : dyn.PX + 3])
             return mavlink.MAVLink_odometry_message(
                 usec,
                 mavlink.MAV_FRAME_LOCAL_NED,
                 mavlink.MAV_FRAME_BODY_FRD,
-                x[dyn.PX],
-                x[dyn.PY],
-                x[dyn.PZ],
+                north,
+                east,
+                down,
                 list(q),
                 v_body[0],
                 v_body[1],
@@ -937,7 +1021,7 @@ class VehicleEndpoint:
                 int(lat * 1e7),
                 int(lon * 1e7),
                 int(alt * 1000),
-                int(-x[dyn.PZ] * 1000),
+                int(-(x[dyn.PZ] - self.spawn_ned_m[2]) * 1000),  # above home
                 _cm(x[dyn.VX]),
                 _cm(x[dyn.VY]),
                 _cm(x[dyn.VZ]),
@@ -960,18 +1044,25 @@ class VehicleEndpoint:
                 14,
             )
         if name == "HOME_POSITION":
+            lat, lon, alt = self.home.to_global(*(float(v) for v in self.spawn_ned_m))
+            north, east, down = self.local_ned_m(self.spawn_ned_m)
             return mavlink.MAVLink_home_position_message(
-                int(self.home.latitude_deg * 1e7),
-                int(self.home.longitude_deg * 1e7),
-                int(self.home.altitude_m * 1000),
-                0.0,
-                0.0,
-                0.0,
+                round(lat * 1e7),
+                round(lon * 1e7),
+                round(alt * 1000),
+                north,
+                east,
+                down,
                 [1.0, 0.0, 0.0, 0.0],
                 0.0,
                 0.0,
                 0.0,
                 usec,
+            )
+        if name == "GPS_GLOBAL_ORIGIN":
+            lat, lon, alt = self.home.to_global(*(float(v) for v in self.local_origin_ned_m))
+            return mavlink.MAVLink_gps_global_origin_message(
+                round(lat * 1e7), round(lon * 1e7), round(alt * 1000), self._origin_set_usec
             )
         if name == "SYS_STATUS":
             remaining = self.battery_remaining_fraction()
@@ -1022,6 +1113,9 @@ class VehicleEndpoint:
             data = load_fields(vehicle.plant, vehicle.cable_sample, self.shared_payload)
             if data is None:
                 return None
+            data[_LOAD_NORTH : _LOAD_NORTH + 3] = self.local_ned_m(
+                data[_LOAD_NORTH : _LOAD_NORTH + 3]
+            )
             return mavlink.MAVLink_debug_float_array_message(
                 time_usec=int(self._wall_clock() * 1e6),
                 name=LOAD_ARRAY_NAME,

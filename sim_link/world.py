@@ -1,9 +1,12 @@
 """A world of N simulated vehicles, each behind its own PX4-SITL-like MAVLink endpoint, run in
 (scaled) real time.
 
-All vehicles share one local NED frame whose origin is the home position; vehicle i starts on
-the ground ``spacing_m * i`` east of it, like a motion-capture arena where every vehicle
-reports in the same frame.
+The plant runs in one arena NED frame whose origin is the home position; vehicle i starts on
+the ground ``spacing_m * i`` east of it (or on the shared payload's ring). What each vehicle
+reports over MAVLink is in its own local frame (``Frames``): by default that frame starts at
+its spawn point, as PX4's EKF2 starts it where the vehicle booted; with ``Frames.SHARED`` every
+vehicle reports in the arena frame, like motion capture. The event log and the stats stay in
+the arena frame.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from sim_link.autopilot.payload_fleet import PayloadFleet
 from sim_link.autopilot.px4 import AutopilotParams, Px4Autopilot
 from sim_link.autopilot.vehicle_sim import SimulatedVehicle
 from sim_link.faults import FaultController, FaultyEndpoint, parse_fault
-from sim_link.mavlink_endpoint import Home
+from sim_link.mavlink_endpoint import Frames, Home
 from sim_link.physics.params import FixedLoad, Load, LoadKind, SlungLoad, _vector3, preset
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 
@@ -46,6 +49,7 @@ class WorldConfig:
     cog_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     home: Home = field(default_factory=Home)
     spacing_m: float = 2.0
+    frames: Frames = Frames.PER_VEHICLE  # where each vehicle's local NED frame starts
     dt_s: float = 0.001
     tick_s: float = 0.004
     bind_host: str = "0.0.0.0"
@@ -74,6 +78,9 @@ class WorldConfig:
         if not (math.isfinite(self.speed) and 0.05 <= self.speed <= 50.0):
             raise ValueError(f"speed must be in [0.05, 50], got {self.speed}")
         preset(self.preset)
+        if not isinstance(self.frames, Frames):
+            known = ", ".join(f.value for f in Frames)
+            raise ValueError(f"frames must be one of {known}; got {self.frames!r}")
         if not isinstance(self.load, LoadKind):
             raise ValueError(f"load must be one of none, fixed, slung; got {self.load!r}")
         _vector3("cog_offset_m", self.cog_offset_m)
@@ -166,6 +173,7 @@ class World:
                         gcs_local_port=config.gcs_local_port_base + i,
                         gcs_remote_port=config.gcs_remote_port,
                         signing_key=config.mavlink_signing_key,
+                        frames=config.frames,
                     )
                 )
             if payload is not None:
@@ -353,7 +361,8 @@ def main(config: WorldConfig) -> None:
             )
             print(
                 f"sim_link: {config.vehicles} vehicle(s), load {load}, "
-                f"controller {config.controller.value}, speed x{config.speed}{signing}; {ports}"
+                f"controller {config.controller.value}, {config.frames.value} frames, "
+                f"speed x{config.speed}{signing}; {ports}"
                 f"; ready after {prepared_s:.1f} s",
                 file=sys.stderr,
                 flush=True,

@@ -105,6 +105,7 @@ def test_instance_slots_skip_busy_ports() -> None:
         (["--hil", "--seed", "-3"], "seed must be a whole number >= 0"),
         (["--hil", "--vehicles", "11"], "1..10 with --hil"),
         (["--hil", "--controller", "fl"], "--controller does not apply with --hil"),
+        (["--hil", "--frames", "shared"], "--frames does not apply with --hil"),
     ],
 )
 def test_sim_link_hil_options_are_checked(args: list[str], reason: str) -> None:

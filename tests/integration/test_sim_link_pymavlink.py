@@ -129,9 +129,11 @@ def test_two_vehicles_have_their_own_system_ids_and_ports(sim, mav, mav_client_f
         )
         assert ack.result == mav.dialect.MAV_RESULT_ACCEPTED
         assert ack.get_srcSystem() == i + 1
-        # Vehicle i starts spacing_m (2 m) east of vehicle i-1, in the shared NED frame.
+        # Each starts its own local frame where it spawned (per-vehicle frames, the default);
+        # vehicle i spawned spacing_m (2 m) east of vehicle i-1 (tests/integration/
+        # test_sim_link_frames.py checks the geodetic side).
         lpn = client.wait_msg("LOCAL_POSITION_NED", _from_autopilot(i + 1))
-        assert (lpn.x, lpn.y) == pytest.approx((0.0, 2.0 * i), abs=0.01)
+        assert (lpn.x, lpn.y) == pytest.approx((0.0, 0.0), abs=0.01)
 
 
 @pytest.mark.timeout(60)
