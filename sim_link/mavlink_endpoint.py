@@ -294,7 +294,7 @@ class VehicleEndpoint:
         # per-vehicle frames its local origin.
         self.spawn_ned_m = np.array(autopilot.vehicle.state_vector[dyn.PX : dyn.PX + 3], float)
         self.local_origin_ned_m = (
-            self.spawn_ned_m.copy() if frames == Frames.PER_VEHICLE else np.zeros(3)
+            self._on_message_grid(self.spawn_ned_m) if frames == Frames.PER_VEHICLE else np.zeros(3)
         )
         self._origin_set_usec = 0  # since boot; GPS_GLOBAL_ORIGIN's time_usec, as PX4's ref time
         self._wall_clock = clock
@@ -933,6 +933,17 @@ class VehicleEndpoint:
 
     def battery_remaining_fraction(self) -> float:
         return max(0.0, 1.0 - self._battery_used_mah / 2100.0)
+
+    def _on_message_grid(self, arena_ned_m: np.ndarray) -> np.ndarray:
+        """The arena point nearest ``arena_ned_m`` whose geodetic position GPS_GLOBAL_ORIGIN
+        carries exactly (1e-7 deg, 1 mm): EKF2 takes its origin from a GPS fix, which has that
+        resolution, so the origin a vehicle reads is its frame's origin, not 5 mm off it."""
+        lat, lon, alt = self.home.to_global(*(float(v) for v in arena_ned_m))
+        return np.array(
+            self.home.to_local(
+                round(lat * 1e7) / 1e7, round(lon * 1e7) / 1e7, round(alt * 1e3) / 1e3
+            )
+        )
 
     def local_ned_m(self, arena_ned_m: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
         """An arena NED position in this vehicle's local frame (frames are parallel, so

@@ -15,6 +15,7 @@ import pytest
 from groundstation.consensus.leader import VirtualLeader
 from groundstation.consensus.metrics import min_separation, sync_errors
 from groundstation.consensus.runner import with_hold
+from groundstation.fleet import Fleet as GroundFleet
 from groundstation.link import FleetLink, GroundZenohSettings
 from tests.helpers import (
     SimLinkProcess,
@@ -28,6 +29,7 @@ from vehicle.interface import (
     CommandKind,
     ConsensusNeighbour,
     ConsensusPlan,
+    FrameMode,
     Keys,
     SampledTrajectory,
     VehicleMode,
@@ -97,6 +99,11 @@ def hovering() -> Iterator[Fleet]:
         assert wait_until(lambda: all(fleet.mode(i) == VehicleMode.IDLE for i in (1, 2)), 90), (
             fleet.output()
         )
+        # sim_link gives each vehicle its own local frame, as PX4 does: place both in one
+        # fleet frame, as the ground station does before any mission.
+        frame = GroundFleet(fleet.link, [1, 2]).establish_frame(FrameMode.GPS)
+        # To GPS_GLOBAL_ORIGIN's resolution (1e-7 deg: 8 mm of longitude here).
+        assert frame["local_origins_ned_m"]["2"] == pytest.approx([0.0, 2.0, 0.0], abs=0.01)
         for i in (1, 2):
             fleet.send(i, Command(CommandKind.ARM))
             fleet.send(i, Command(CommandKind.TAKEOFF, altitude_m=1.5))

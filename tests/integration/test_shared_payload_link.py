@@ -34,9 +34,10 @@ def test_each_vehicle_reports_its_cable_to_the_shared_payload(
         )
         # Each vehicle's local frame starts where it spawned, so the payload (at home) is
         # ``north`` south of its origin.
+        # (To 6 mm: the origin is on GPS_GLOBAL_ORIGIN's 1e-7 deg grid, as from a GPS fix.)
         position = link.wait_msg("LOCAL_POSITION_NED", timeout_s=10.0)
-        assert position.x == pytest.approx(0.0, abs=1e-3)
-        assert position.y == pytest.approx(0.0, abs=1e-3)
+        assert position.x == pytest.approx(0.0, abs=0.006)
+        assert position.y == pytest.approx(0.0, abs=0.006)
         load = link.wait(
             "DEBUG_FLOAT_ARRAY",
             lambda m: m.get_srcComponent() == LOAD_COMPONENT_ID and m.name == "LOAD",
@@ -45,7 +46,8 @@ def test_each_vehicle_reports_its_cable_to_the_shared_payload(
         data = load.data
         # On the ground: payload at home, cable slack and pointing at it (horizontal, so
         # theta_L = -90 deg from vehicle 1 north of it, +90 deg from vehicle 2 south of it).
-        assert data[4:7] == pytest.approx([-north, 0.0, 0.0], abs=1e-6)
+        assert data[4:7] == pytest.approx([-north, 0.0, 0.0], abs=0.006)
+        assert data[4] - position.x == pytest.approx(-north, abs=1e-6)
         assert data[10] == 0.0  # slack
         assert data[11] == pytest.approx(1.2)
         assert data[12] == pytest.approx(0.3)

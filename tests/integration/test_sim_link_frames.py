@@ -108,7 +108,9 @@ def test_per_vehicle_frames_start_at_each_spawn_point(
         assert _global_ned_m(gps)[:2] == pytest.approx(global_ned[i][:2], abs=0.02)
         # Home is the spawn point: the local frame's (0, 0, 0), and its geodetic point.
         home = link.wait_msg("HOME_POSITION", _from(system_id), timeout_s=3.0)
-        assert (home.x, home.y, home.z) == (0.0, 0.0, 0.0)
+        # The local origin sits on GPS_GLOBAL_ORIGIN's grid (1e-7 deg, 1 mm), as EKF2 takes it
+        # from a GPS fix: within 6 mm of the spawn point.
+        assert (home.x, home.y, home.z) == pytest.approx((0.0, 0.0, 0.0), abs=0.006)
         lat, lon, _ = HOME.to_global(0.0, SPACING_M * i, 0.0)
         assert (home.latitude, home.longitude, home.altitude) == (_e7(lat), _e7(lon), 488_000)
     # The global positions still say where the vehicles are: vehicle 2 is 2 m east of 1
