@@ -21,6 +21,7 @@ _BENCH_RANGES: dict[str, list[tuple[str, float, float]]] = {
     "link-faults": [("loss", 0.0, 100.0), ("latency_ms", 0.0, 5000.0)],
     "hil": [("duration_s", 1.0, 3600.0)],
     "autopilots": [],
+    "fleet": [("runs", 1, 20)],
 }
 
 
@@ -85,6 +86,15 @@ def _bench(args: argparse.Namespace) -> int:
             result = bench_autopilots(args.px4_dir, args.plot, args.report)
         except (Px4Error, RuntimeError, OSError) as error:
             print(f"loadlift bench autopilots: error: {error}", file=sys.stderr)
+            return 1
+    elif args.target == "fleet":
+        from groundstation.bench_fleet import bench_fleet
+        from groundstation.px4_sitl import Px4Error
+
+        try:
+            result = bench_fleet(args.runs, args.px4_dir, args.report)
+        except (Px4Error, RuntimeError, OSError) as error:
+            print(f"loadlift bench fleet: error: {error}", file=sys.stderr)
             return 1
     else:
         from groundstation.fault_bench import run_fault_bench
@@ -298,6 +308,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--plot", type=Path, default=None, metavar="PATH.png", help="step responses and bars"
     )
     autopilots.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="PATH.md",
+        help="also write a dated Markdown results page (docs/results/)",
+    )
+    fleet = benchmark(
+        "fleet",
+        "consensus with every vehicle in its own local frame, placed in the fleet frame: "
+        "sim_link (per-vehicle and shared frames, the shared payload) and, with --px4-dir, "
+        "four PX4 SIH instances and one SIH hovering alone",
+    )
+    fleet.add_argument("--runs", type=int, default=3, help="runs of each case, 1-20 (default 3)")
+    fleet.add_argument(
+        "--px4-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="PX4 SITL build with bin/px4 and etc/; without it the PX4 SIH cases are skipped",
+    )
+    fleet.add_argument(
         "--report",
         type=Path,
         default=None,

@@ -212,11 +212,12 @@ def run_consensus_mission(
             record = link.latest(anchor)
             if record is None:
                 raise FleetError(f"vehicle {anchor}: no telemetry")
-            # A shared payload's cables pull every vehicle inwards off its hover point until
-            # its integrators take the pull up: the hover point (the setpoint) is where the
-            # slots are, so no vehicle's reference jumps when the consensus starts.
+            # The hover point (the setpoint), not where the vehicle is: a shared payload's
+            # cables pull every vehicle inwards off it until its integrators take the pull up,
+            # and a GPS fleet's vehicles wander about it (PX4 SIH: 2 m in 20 s). The slots are
+            # laid out from the hover points, so no reference jumps when the consensus starts.
             hover = record.telemetry.reference_position_ned_m
-            if not (shared and np.all(np.isfinite(hover))):
+            if not np.all(np.isfinite(hover)):
                 hover = record.telemetry.position_ned_m
             return np.array(hover) - np.array(spec.offsets_ned_m.get(anchor, (0.0, 0.0, 0.0)))
 

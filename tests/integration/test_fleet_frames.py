@@ -4,9 +4,13 @@ ground station's checks and SET_FRAME over a real Zenoh session."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +31,7 @@ from vehicle.interface import (
 pytestmark = [pytest.mark.integration]
 
 SPACING_M = 2.0  # sim_link's default --spacing-m
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclass
@@ -161,3 +166,28 @@ def test_a_shared_motion_capture_frame_keeps_the_arena_positions(
     pair.fleet.establish_frame(FrameMode.GPS)
     assert pair.position(2)[1] == pytest.approx(SPACING_M, abs=0.05)
     assert math.hypot(*pair.position(1)[:2]) < 0.05
+
+
+@pytest.mark.timeout(300)
+def test_the_consensus_mission_meets_its_targets_with_every_vehicle_in_its_own_frame(
+    tmp_path: Path,
+) -> None:
+    """``loadlift sitl --mission consensus --vehicles 4``: sim_link gives each vehicle its own
+    local frame (the default); issue 8's targets hold in the fleet frame."""
+    result = subprocess.run(
+        [sys.executable, "-m", "groundstation", "sitl", "--mission", "consensus"]
+        + ["--vehicles", "4", "--json", "--logs", str(tmp_path / "logs")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["ok"] is True, summary
+    targets = summary["targets"]
+    assert targets["sync_error_max_after_3s_m<=0.05"] and targets["min_separation_m>=1"], summary
+    origins = summary["frame"]["local_origins_ned_m"]
+    for i in range(4):
+        assert origins[str(i + 1)] == pytest.approx([0.0, SPACING_M * i, 0.0], abs=0.01)
+    assert summary["frame"]["formed_up_m"] == {}  # already in formation: nothing moved
