@@ -194,8 +194,6 @@ class AutopilotState:
     """Origin of the autopilot's local frame (GPS_GLOBAL_ORIGIN); None until reported."""
     home: Geodetic | None = None
     """The autopilot's home (HOME_POSITION); None until reported."""
-    global_position: Geodetic | None = None
-    """The autopilot's global position estimate (GLOBAL_POSITION_INT); None until reported."""
     gps_fix_type: int = 0
     """GPS_RAW_INT fix type (0 none, 1 no fix, 2 2D, 3 3D, 4 DGPS, 5/6 RTK)."""
     origin_changes: int = 0
@@ -772,7 +770,6 @@ class AutopilotLink:
             ("GPS_GLOBAL_ORIGIN", self._on_gps_global_origin),
             ("HOME_POSITION", self._on_home_position),
             ("GPS_RAW_INT", self._on_gps_raw),
-            ("GLOBAL_POSITION_INT", self._on_global_position),
         ):
             handle = direct_plugin.subscribe_message(
                 message_name, self._on_sdk_thread(message_name.lower(), message_handler)
@@ -1068,10 +1065,33 @@ class AutopilotLink:
         if home is not None:
             self.state.home = home
 
-    def _on_global_position(self, message: Any) -> None:
-        position = self._geodetic(message, "lat", "lon", "alt")
-        if position is not None:
-            self.state.global_position = position
+    async def global_position(self, timeout_s: float = GETTER_TIMEOUT_S) -> Geodetic | None:
+        """The autopilot's next global position estimate (GLOBAL_POSITION_INT), or None within
+        ``timeout_s``. Asked when needed: at 50 Hz a standing subscription would cost each
+        vehicle process a Python callback per message for a value read once per mission."""
+        plugin = getattr(self._direct, "_plugin", None)
+        if plugin is None:
+            return None
+        loop = asyncio.get_running_loop()
+        found: asyncio.Future[Geodetic] = loop.create_future()
+
+        def deliver(position: Geodetic) -> None:
+            if not found.done():
+                found.set_result(position)
+
+        def on_message(message: Any, _user_data: Any) -> None:  # MAVSDK's callback thread
+            position = self._geodetic(message, "lat", "lon", "alt")
+            if position is not None:
+                loop.call_soon_threadsafe(deliver, position)
+
+        handle = plugin.subscribe_message("GLOBAL_POSITION_INT", on_message)
+        try:
+            return await asyncio.wait_for(found, timeout_s)
+        except TimeoutError:
+            return None
+        finally:
+            with contextlib.suppress(Exception):
+                plugin.unsubscribe_message(handle)
 
     def _on_gps_raw(self, message: Any) -> None:
         if message.system_id != self._system_id:

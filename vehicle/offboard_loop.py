@@ -657,7 +657,7 @@ class VehicleNode:
             return self._start_offsets(command.offsets)
         if kind == CommandKind.SET_FRAME:
             assert command.frame is not None
-            return self._set_frame(command.frame)
+            return await self._set_frame(command.frame)
         if kind == CommandKind.START_TRAJECTORY:
             assert command.trajectory_id is not None and command.start_unix_s is not None
             trajectory = self.trajectories.get(command.trajectory_id)
@@ -688,7 +688,7 @@ class VehicleNode:
             return ""
         return f"unsupported command {kind.value}"
 
-    def _set_frame(self, frame: FleetFrame) -> str:
+    async def _set_frame(self, frame: FleetFrame) -> str:
         """Fly in ``frame`` from now on; '' or why not (nothing changes then)."""
         if self.mode != VehicleMode.IDLE:
             # Positions would jump under a loaded trajectory or a hold point.
@@ -716,8 +716,9 @@ class VehicleNode:
         if not all(math.isfinite(v) for v in local):
             return "no local position from the autopilot yet"
         position = transform.position_to_fleet(local)
-        if state.global_position is not None:
-            from_global = ned_from_geodetic(frame.origin, state.global_position)
+        global_position = await self.autopilot.global_position()
+        if global_position is not None:
+            from_global = ned_from_geodetic(frame.origin, global_position)
             mismatch = math.dist(position[:2], from_global[:2])
             if mismatch > MAX_FRAME_MISMATCH_M:
                 return (
