@@ -35,9 +35,22 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any, Protocol, cast
+
+import numpy as np
 
 from groundstation.processes import DEFAULT_PORT_RANGE, PORT_RANGE_ENV, sim_link_port_args
+from vehicle.interface import (
+    SampledTrajectory,
+    Status,
+    Telemetry,
+    Trajectory,
+    TrajectorySample,
+    VehicleMode,
+)
+
+if TYPE_CHECKING:
+    from groundstation.link import FleetLink
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -185,6 +198,7 @@ def wait_tcp_accepts(
 
 # --- processes ---------------------------------------------------------------------------------
 
+_prctl: Callable[..., int] | None
 try:  # resolved here, not in the forked child (no dlopen between fork and exec)
     _prctl = ctypes.CDLL(None, use_errno=True).prctl
 except (AttributeError, OSError):  # not Linux
@@ -428,8 +442,28 @@ class VehicleProcess(ChildProcess):
         )
 
 
+def latest_telemetry(link: FleetLink, vehicle_id: int) -> Telemetry:
+    """The newest telemetry of ``vehicle_id`` that reached ``link``; AssertionError if none."""
+    record = link.latest(vehicle_id)
+    assert record is not None, f"no telemetry from vehicle {vehicle_id}"
+    return record.telemetry
+
+
+def status_of(link: FleetLink, vehicle_id: int) -> Status:
+    """The newest status of ``vehicle_id`` that reached ``link``; AssertionError if none."""
+    status = link.status(vehicle_id)
+    assert status is not None, f"no status from vehicle {vehicle_id}"
+    return status
+
+
+def mode_is(link: FleetLink, vehicle_id: int, mode: VehicleMode) -> bool:
+    """Whether the newest status of ``vehicle_id`` (if any yet) reports ``mode``."""
+    status = link.status(vehicle_id)
+    return status is not None and status.mode == mode
+
+
 def telemetry_at_rest(
-    link: Any,
+    link: FleetLink,
     vehicle_id: int,
     timeout_s: float = 10.0,
     samples: int = 25,
@@ -447,3 +481,30 @@ def telemetry_at_rest(
         )
 
     return wait_until(rested, timeout_s)
+
+
+# --- trajectories ------------------------------------------------------------------------------
+
+
+class FullySampled(Protocol):
+    """A ``SampledTrajectory`` known to carry velocities and accelerations (what the planners
+    produce), so tests index them without a None check each time."""
+
+    trajectory_id: str
+    t_s: np.ndarray
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+    acceleration_ned_m_s2: np.ndarray
+
+    @property
+    def duration_s(self) -> float: ...
+
+    def sample(self, t_s: float) -> TrajectorySample: ...
+
+
+def fully_sampled(trajectory: Trajectory) -> FullySampled:
+    """``trajectory``, asserted to be sampled with velocities and accelerations."""
+    assert isinstance(trajectory, SampledTrajectory), type(trajectory)
+    assert trajectory.velocity_ned_m_s is not None, "no velocities"
+    assert trajectory.acceleration_ned_m_s2 is not None, "no accelerations"
+    return cast(FullySampled, trajectory)

@@ -99,7 +99,9 @@ def test_virtual_leader_mission_and_the_commands_it_builds(tmp_path: Path) -> No
     spec = load_mission(path).consensus
     assert spec is not None and spec.virtual and spec.leader_id == 200
     assert spec.followers == [1, 2, 3]
-    trajectory = SampledTrajectory("l", [0.0, 1.0], [[0, 0, -1.5], [0.5, 0, -1.5]])
+    trajectory = SampledTrajectory(
+        "l", np.array([0.0, 1.0]), np.array([[0, 0, -1.5], [0.5, 0, -1.5]])
+    )
     first = consensus_plan(spec, 1, trajectory, 1.7e9, "c")
     assert first.leader_weight == 1.0 and first.neighbours == ()
     second = consensus_plan(spec, 3, trajectory, 1.7e9, "c")
@@ -109,7 +111,9 @@ def test_virtual_leader_mission_and_the_commands_it_builds(tmp_path: Path) -> No
 
 
 def test_virtual_leader_speaks_like_a_vehicle() -> None:
-    trajectory = SampledTrajectory("l", [0.0, 2.0], [[0, 0, -1.5], [1.0, 0, -1.5]])
+    trajectory = SampledTrajectory(
+        "l", np.array([0.0, 2.0]), np.array([[0, 0, -1.5], [1.0, 0, -1.5]])
+    )
     sent: list[bytes] = []
     leader = VirtualLeader(200, trajectory, 1000.0, sent.append, rate_hz=50.0)
     leader.stop()
@@ -123,7 +127,9 @@ def test_virtual_leader_speaks_like_a_vehicle() -> None:
 def test_virtual_leader_flies_on_the_followers_clock_from_the_start() -> None:
     """Followers fly their trajectories on their autopilots' clock (a lockstep simulator may
     run at half speed): the leader's trajectory time advances at their rate too."""
-    trajectory = SampledTrajectory("l", [0.0, 2.0], [[0, 0, -1.5], [1.0, 0, -1.5]])
+    trajectory = SampledTrajectory(
+        "l", np.array([0.0, 2.0]), np.array([[0, 0, -1.5], [1.0, 0, -1.5]])
+    )
     rates = [0.5]
     leader = VirtualLeader(200, trajectory, 1000.0, lambda _: None, clock_rate=lambda: rates[0])
     leader.stop()
@@ -159,13 +165,19 @@ def test_min_separation_finds_the_closest_pair_and_time() -> None:
 
 def test_with_hold_appends_a_rest_of_the_given_length() -> None:
     sampled = SampledTrajectory(
-        "s", [0.0, 1.0], [[0, 0, -1], [1, 0, -1]], [[0, 0, 0], [0, 0, 0]], [[1, 0, 0], [-1, 0, 0]]
+        "s",
+        np.array([0.0, 1.0]),
+        np.array([[0, 0, -1], [1, 0, -1]]),
+        np.array([[0, 0, 0], [0, 0, 0]]),
+        np.array([[1, 0, 0], [-1, 0, 0]]),
     )
     held = with_hold(sampled, 2.0)
     assert held.duration_s == 3.0
     assert_allclose(held.sample(2.2).position_ned_m, [1, 0, -1])
     assert_allclose(held.sample(2.2).velocity_ned_m_s, [0, 0, 0])
-    polynomial = PolynomialTrajectory("p", [0.0, 1.0], [[[0, 1], [0, 0], [-1, 0]]])
+    polynomial = PolynomialTrajectory(
+        "p", np.array([0.0, 1.0]), np.array([[[0, 1], [0, 0], [-1, 0]]])
+    )
     held_p = with_hold(polynomial, 1.5)
     assert held_p.duration_s == 2.5
     assert_allclose(held_p.sample(2.0).position_ned_m, [1, 0, -1])
@@ -180,6 +192,7 @@ def test_sync_error_series_lands_in_the_recording(tmp_path: Path) -> None:
             sink.log_sync_error(2, times, np.zeros(3))
     contents = read_recording(path)
     component = contents.components[("/plots/vehicle2/sync_error_m", "Scalars:scalars")]
+    assert component.times_ns is not None  # temporal, not static
     assert len(component.times_ns) == 50
     assert component.times_ns[0] == pytest.approx(times[0] * 1e9, abs=1e3)
     views = {view.name: view for view in contents.views}

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -34,7 +36,9 @@ STAND_IN = TrackingModel.from_plant(hummingbird, REFERENCE_SLUNG_LOAD)
 HOVER = (0.0, 0.0, -1.5)
 
 
-def _model_flight(model: TrackingModel, delay_s: float, noise: float, seed: int = 1):
+def _model_flight(
+    model: TrackingModel, delay_s: float, noise: float, seed: int = 1
+) -> tuple[IdentificationFlight, tuple[np.ndarray, np.ndarray]]:
     """The excitation flown by the linear model itself, with measurement noise."""
     trajectory = shifted(excitation_trajectory(), HOVER)
     t = np.arange(0.0, trajectory.duration_s + 3.0, 0.02)
@@ -141,10 +145,10 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
     ],
 )
 def test_bad_model_files_are_refused_naming_the_field(
-    tmp_path: Path, change: object, field: str, rule: str
+    tmp_path: Path, change: Callable[[dict[str, Any]], object], field: str, rule: str
 ) -> None:
     document = model_document(STAND_IN)
-    change(document)  # type: ignore[operator]
+    change(document)
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(document))
     with pytest.raises(IdentificationError) as caught:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from groundstation.learning.lspi import LSPI, EpsilonDecay, QuadraticBasis
 from groundstation.learning.references import ReferenceKind, make_reference
 from groundstation.mission import MissionError, load_mission
 from groundstation.runner import plan
+from tests.helpers import fully_sampled
 
 CENTER = (0.0, 0.0, -0.9)  # the load under the vehicle hovering at 1.5 m on 0.6 m
 
@@ -34,7 +36,7 @@ def run(argv: list[str]) -> int:
     return int(args.handler(args))
 
 
-def last_json(capsys: pytest.CaptureFixture[str]) -> dict[str, object]:
+def last_json(capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
@@ -127,7 +129,7 @@ def test_learn_lspi_cli_writes_policy_trajectory_and_plot(
     assert (tmp_path / "curve.png").stat().st_size > 10_000
     learner = LSPI.load(tmp_path / "p.north.npz", QuadraticBasis(AgentConfig().state_scales))
     assert learner.steps == 60 and learner.metadata["axis"] == "north"
-    trajectory = load_trajectory_file(tmp_path / "t.json")
+    trajectory = fully_sampled(load_trajectory_file(tmp_path / "t.json"))
     assert 2.0 <= trajectory.duration_s <= 4.0  # the learnt 2 s and the braking to rest
     np.testing.assert_allclose(trajectory.position_ned_m[0], 0.0)
     np.testing.assert_allclose(trajectory.velocity_ned_m_s[-1], 0.0)
@@ -149,9 +151,9 @@ def test_learn_nelder_mead_lowers_the_time_weighted_load_error(
     assert run(["learn", "nelder-mead", "--max-rollouts", "40", "--json"]) == 0
     summary = last_json(capsys)
     assert summary["rollouts"] >= 40 and summary["iterations"] > 0
-    assert summary["cost_m2"] < 0.7 * summary["initial_cost_m2"]  # type: ignore[operator]
-    assert summary["load_rms_error_m"] < summary["initial_load_rms_error_m"]  # type: ignore[operator]
-    assert len(summary["taylor_coefficients"]) == 11  # type: ignore[arg-type]
+    assert summary["cost_m2"] < 0.7 * summary["initial_cost_m2"]
+    assert summary["load_rms_error_m"] < summary["initial_load_rms_error_m"]
+    assert len(summary["taylor_coefficients"]) == 11
 
 
 def test_missions_fly_saved_trajectories(tmp_path: Path) -> None:

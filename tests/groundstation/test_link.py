@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import zenoh
 
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.helpers import free_tcp_port, wait_until
+from tests.helpers import free_tcp_port, latest_telemetry, wait_until
 from tests.vehicle.test_interface import make_status, make_telemetry
 from vehicle.interface import Keys
 from vehicle.zenoh_bridge import ZenohSettings
 
 
-def _publish_until(publish, predicate, timeout_s: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
+def _publish_until(
+    publish: Callable[[], object], predicate: Callable[[], object], timeout_s: float = 5.0
+) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         publish()
@@ -42,7 +45,7 @@ def test_a_vehicle_cannot_speak_for_another() -> None:
         peer.put(keys.telemetry(2), honest.encode())
         peer.put(keys.status(2), make_status(vehicle_id=2).encode())
         assert wait_until(lambda: link.latest(2) is not None and link.status(2) is not None)
-        assert link.latest(2).telemetry.vehicle_id == 2  # type: ignore[union-attr]
+        assert latest_telemetry(link, 2).vehicle_id == 2
     finally:
         peer.close()
         link.close()

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -105,7 +107,7 @@ def test_exploration_decays_exponentially() -> None:
     assert learner.exploration_probability() == pytest.approx(0.1)
 
 
-def test_save_load_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_save_load_round_trip(tmp_path: Path) -> None:
     learner = train_lq(5, steps=300)
     path = tmp_path / "lq.npz"
     learner.save(path, metadata={"problem": "scalar lq"})
@@ -127,7 +129,7 @@ def test_save_load_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_array_equal(restored.theta, learner.theta)
 
 
-def test_load_rejects_bad_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_load_rejects_bad_files(tmp_path: Path) -> None:
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not an npz")
     with pytest.raises(ValueError, match="not a saved LSPI learner"):
@@ -151,9 +153,9 @@ def test_load_rejects_bad_files(tmp_path) -> None:  # type: ignore[no-untyped-de
     ],
 )
 def test_bad_hyperparameters_are_named(kwargs: dict[str, object], message: str) -> None:
-    arguments: dict[str, object] = {"action_bounds": (-1.0, 1.0), **kwargs}
+    arguments: dict[str, Any] = {"action_bounds": (-1.0, 1.0), **kwargs}  # bad types too
     with pytest.raises(ValueError, match=message):
-        LSPI(QuadraticBasis([1.0]), **arguments)  # type: ignore[arg-type]
+        LSPI(QuadraticBasis([1.0]), **arguments)
 
 
 def test_observe_rejects_bad_samples() -> None:

@@ -4,6 +4,7 @@ with the followers' consensus term (``planning.payload_plant.RingConsensus``).""
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -89,8 +90,9 @@ def test_the_mission_plant_flies_the_missions_consensus() -> None:
     consensus = ring_consensus(mission)
     assert consensus is not None
     assert consensus.parents == (VIRTUAL,) * 4  # every vehicle follows the virtual leader
-    assert consensus.boundary_position_m == mission.consensus.boundary_position_m  # type: ignore[union-attr]
     spec = mission.consensus
+    assert spec is not None
+    assert consensus.boundary_position_m == spec.boundary_position_m
     assert spec is not None and spec.virtual
     # The gain conditions hold for the plan's peak (0.8 x the acceleration limit).
     peak = 0.8 * mission.limits.max_acceleration_m_s2
@@ -137,16 +139,16 @@ def test_the_cubic_baseline_mission_differs_only_in_the_method() -> None:
     import tomllib
     from importlib import resources
 
-    def read(name: str) -> dict[str, object]:
+    def read(name: str) -> dict[str, Any]:
         path = resources.files("groundstation") / f"config/missions/{name}.toml"
         return tomllib.loads(path.read_text())
 
     planned, baseline = read("consensus-payload"), read("consensus-payload-cubic")
-    assert planned["trajectory"]["method"] == "nelder-mead"  # type: ignore[index]
-    assert baseline["trajectory"]["method"] == "cubic"  # type: ignore[index]
+    assert planned["trajectory"]["method"] == "nelder-mead"
+    assert baseline["trajectory"]["method"] == "cubic"
     for data in (planned, baseline):
         for key in ("name", "description"):
             data.pop(key)
-        data["trajectory"].pop("method")  # type: ignore[attr-defined]
+        data["trajectory"].pop("method")
     assert planned == baseline
     assert load_mission("consensus-payload-cubic").plant.payload_ring_radius_m == 1.2

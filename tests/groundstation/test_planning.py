@@ -23,6 +23,7 @@ from groundstation.planning.nelder_mead import (
 from groundstation.planning.shaping import ShaperKind, plan_shaped, shape, zv_shaper, zvd_shaper
 from groundstation.planning.swing import LoadSwingModel, SwingFreeProblem, TrackingModel
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
+from tests.helpers import fully_sampled
 from vehicle.interface import PolynomialTrajectory
 
 G = 9.80665
@@ -66,7 +67,7 @@ def test_shapers_cancel_their_mode_and_zvd_is_more_robust() -> None:
 def test_shaping_the_cubic_keeps_the_end_points_and_its_derivatives_consistent() -> None:
     base = cubic_chain([0, 0, -1.5], [[2, 0, -1.5]], 4.0)
     shaper = zvd_shaper(4.4)
-    shaped = shape(base, shaper, sample_period_s=0.005)
+    shaped = fully_sampled(shape(base, shaper, sample_period_s=0.005))
     assert shaped.duration_s == pytest.approx(4.0 + shaper.duration_s)
     assert_allclose(shaped.position_ned_m[0], [0, 0, -1.5])
     assert_allclose(shaped.position_ned_m[-1], [2, 0, -1.5], atol=1e-12)
@@ -230,7 +231,7 @@ def _model() -> LoadSwingModel:
 
 def test_dp_meets_the_boundary_conditions_and_ends_swing_free_in_its_model() -> None:
     result = plan_dp(SwingFreeProblem.reference_maneuver(), _model())
-    trajectory = result.trajectory
+    trajectory = fully_sampled(result.trajectory)
     assert trajectory.duration_s == pytest.approx(4.0)
     assert np.allclose(np.diff(trajectory.t_s), 0.02)
     assert_allclose(trajectory.position_ned_m[0], [0, 0, -1.5])
@@ -245,7 +246,7 @@ def test_dp_meets_the_boundary_conditions_and_ends_swing_free_in_its_model() -> 
 
 
 def test_dp_is_consistent_position_velocity_acceleration() -> None:
-    trajectory = plan_dp(SwingFreeProblem.reference_maneuver(), _model()).trajectory
+    trajectory = fully_sampled(plan_dp(SwingFreeProblem.reference_maneuver(), _model()).trajectory)
     t = trajectory.t_s
     p, v, a = (
         trajectory.position_ned_m,
@@ -284,7 +285,7 @@ def test_dp_rejects_bad_configuration() -> None:
 def test_closed_loop_dp_meets_the_boundary_conditions() -> None:
     tracking = TrackingModel.from_plant(hummingbird, REFERENCE_SLUNG_LOAD)
     problem = SwingFreeProblem((0, 0, -1.5), ((2, 1, -2.0),), 4.0)
-    trajectory = plan_dp_closed_loop(problem, tracking).trajectory
+    trajectory = fully_sampled(plan_dp_closed_loop(problem, tracking).trajectory)
     assert_allclose(trajectory.position_ned_m[0], [0, 0, -1.5])
     assert_allclose(trajectory.position_ned_m[-1], [2, 1, -2.0], atol=1e-3)
     assert_allclose(trajectory.velocity_ned_m_s[[0, -1]], 0.0)

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ def run(argv: list[str]) -> int:
     return int(args.handler(args))
 
 
-def last_json(capsys: pytest.CaptureFixture[str]) -> dict[str, object]:
+def last_json(capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
     lines = capsys.readouterr().out.strip().splitlines()
     return json.loads(lines[-1])
 
@@ -45,9 +46,9 @@ def test_plan_swing_free_reports_the_residual_against_the_cubic(
     ):
         assert key in summary
     assert summary["method"] == "zvd"
-    assert 0.0 < float(summary["residual_ratio"]) < 0.5  # type: ignore[arg-type]
+    assert 0.0 < float(summary["residual_ratio"]) < 0.5
     assert summary["residual_ratio"] == pytest.approx(
-        float(summary["residual_swing_deg"]) / float(summary["cubic_residual_swing_deg"]),  # type: ignore[arg-type]
+        float(summary["residual_swing_deg"]) / float(summary["cubic_residual_swing_deg"]),
         rel=1e-3,
     )
     # The saved logs feed `analyze psd`: the shaped move leaves less swing power after it ends.
@@ -66,7 +67,7 @@ def test_plan_swing_free_reports_the_residual_against_the_cubic(
         == 0
     )
     psd = last_json(capsys)
-    assert float(psd["theta_power_ratio"]) < 0.1  # type: ignore[arg-type]
+    assert float(psd["theta_power_ratio"]) < 0.1
 
 
 def test_plan_with_a_wrong_cable_length_and_the_cubic_itself(
@@ -79,7 +80,7 @@ def test_plan_with_a_wrong_cable_length_and_the_cubic_itself(
     )
     summary = last_json(capsys)
     assert summary["cable_length_error"] == 0.2
-    assert float(summary["residual_ratio"]) < 1.0  # type: ignore[arg-type]
+    assert float(summary["residual_ratio"]) < 1.0
 
 
 @pytest.mark.parametrize(
@@ -147,8 +148,8 @@ def test_shared_payload_nelder_mead_beats_the_cubic(capsys: pytest.CaptureFixtur
     summary = last_json(capsys)
     assert summary["payload"] == "shared" and summary["vehicles"] == 3
     assert summary["rollouts"] <= 40
-    assert 0.0 < float(summary["residual_ratio"]) < 0.2  # type: ignore[arg-type]  # 0.067
-    assert float(summary["cubic_residual_swing_deg"]) > 0.5  # type: ignore[arg-type]
+    assert 0.0 < float(summary["residual_ratio"]) < 0.2  # 0.067
+    assert float(summary["cubic_residual_swing_deg"]) > 0.5
 
 
 def test_shared_payload_refuses_the_model_based_planners(

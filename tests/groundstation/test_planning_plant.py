@@ -26,6 +26,7 @@ from groundstation.planning.swing import (
     TRACK_NX,
     TRACK_TILT,
     LoadSwingModel,
+    PlanResult,
     SwingFreeProblem,
     TrackingModel,
 )
@@ -83,7 +84,7 @@ def test_tracking_model_predicts_the_plant_load_angle(
 
 
 @pytest.fixture(scope="module")
-def flown(plant: InProcessPlant, cubic: Trajectory) -> dict[str, tuple[float, object]]:
+def flown(plant: InProcessPlant, cubic: Trajectory) -> dict[str, tuple[float, PlanResult | None]]:
     model = LoadSwingModel.from_plant(hummingbird, REFERENCE_SLUNG_LOAD)
     tracking = TrackingModel.from_plant(hummingbird, REFERENCE_SLUNG_LOAD)
     results = {
@@ -104,7 +105,7 @@ def flown(plant: InProcessPlant, cubic: Trajectory) -> dict[str, tuple[float, ob
 
 @pytest.mark.parametrize("method", ["zv", "zvd", "dp", "dp-closed-loop", "nelder-mead"])
 def test_each_method_beats_the_cubic_on_the_plant(
-    flown: dict[str, tuple[float, object]], method: str
+    flown: dict[str, tuple[float, PlanResult | None]], method: str
 ) -> None:
     cubic_residual = flown["cubic"][0]
     assert cubic_residual > 4.0  # the cubic really leaves the load swinging (seed: ~6 deg)
@@ -112,22 +113,22 @@ def test_each_method_beats_the_cubic_on_the_plant(
 
 
 def test_targets_of_the_closed_loop_dp_and_nelder_mead(
-    flown: dict[str, tuple[float, object]],
+    flown: dict[str, tuple[float, PlanResult | None]],
 ) -> None:
     cubic_residual = flown["cubic"][0]
     assert flown["dp-closed-loop"][0] <= 0.05 * cubic_residual
     residual, result = flown["nelder-mead"]
     assert residual <= 0.05 * cubic_residual
-    assert result.rollouts <= 300  # type: ignore[attr-defined]
+    assert result is not None and result.rollouts <= 300
 
 
 def test_planned_trajectories_end_where_they_should(
-    flown: dict[str, tuple[float, object]],
+    flown: dict[str, tuple[float, PlanResult | None]],
 ) -> None:
     for name, (_, result) in flown.items():
         if result is None:
             continue
-        trajectory = result.trajectory  # type: ignore[attr-defined]
+        trajectory = result.trajectory
         start, end = trajectory.sample(0.0), trajectory.sample(trajectory.duration_s - 1e-9)
         np.testing.assert_allclose(start.position_ned_m, [0, 0, -1.5], atol=1e-9, err_msg=name)
         np.testing.assert_allclose(end.position_ned_m, [2, 0, -1.5], atol=1e-3, err_msg=name)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 import pytest
 
 from groundstation.fleet import FleetError
+from groundstation.link import FleetLink
 from groundstation.planning.cubic import cubic_chain
 from groundstation.runner import check_limits, clock_rate, summarize
 from vehicle.interface import Limits, Status, Telemetry, VehicleMode
@@ -47,6 +49,11 @@ class _Link:
         return self.records
 
 
+def _fleet_link(statuses: dict[int, Status], history: list[Telemetry]) -> FleetLink:
+    """A ``_Link`` where the runner takes a FleetLink (it reads nothing else of one)."""
+    return cast(FleetLink, _Link(statuses, history))
+
+
 def _status(vehicle_id: int, rate: float) -> Status:
     return Status(vehicle_id, VehicleMode.HOVER, "", "", "", (), autopilot_clock_rate=rate)
 
@@ -63,15 +70,15 @@ def _sample(sample_unix_s: float, swing_rad: float) -> Telemetry:
 def test_the_slowest_reported_autopilot_clock_converts_the_summary_windows() -> None:
     """The vehicles fly on their autopilots' clocks: 5 plant seconds of residual window are
     10 wall seconds at 0.5x."""
-    assert clock_rate(_Link({}, []), [1, 2]) == 1.0  # nothing reported: wall time
-    assert clock_rate(_Link({1: _status(1, math.nan)}, []), [1]) == 1.0
-    assert clock_rate(_Link({1: _status(1, 0.8), 2: _status(2, 0.5)}, []), [1, 2]) == 0.5
+    assert clock_rate(_fleet_link({}, []), [1, 2]) == 1.0  # nothing reported: wall time
+    assert clock_rate(_fleet_link({1: _status(1, math.nan)}, []), [1]) == 1.0
+    assert clock_rate(_fleet_link({1: _status(1, 0.8), 2: _status(2, 0.5)}, []), [1, 2]) == 0.5
     move_end = 1000.0
-    link = _Link(
+    link = _fleet_link(
         {1: _status(1, 0.5)}, [_sample(move_end + 1.0, 0.01), _sample(move_end + 8.0, 0.05)]
     )
-    wall = summarize(link, 1, move_end - 4.0, move_end, move_end - 20.0, move_end + 12.0)  # type: ignore[arg-type]
-    half = summarize(link, 1, move_end - 8.0, move_end, move_end - 20.0, move_end + 12.0, 0.5)  # type: ignore[arg-type]
+    wall = summarize(link, 1, move_end - 4.0, move_end, move_end - 20.0, move_end + 12.0)
+    half = summarize(link, 1, move_end - 8.0, move_end, move_end - 20.0, move_end + 12.0, 0.5)
     assert wall["residual_swing_deg"] == pytest.approx(math.degrees(0.01), abs=1e-3)
     assert half["residual_swing_deg"] == pytest.approx(math.degrees(0.05), abs=1e-3)
     assert half["autopilot_clock_rate"] == 0.5

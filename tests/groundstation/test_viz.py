@@ -10,6 +10,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -194,6 +195,7 @@ def test_sample_time_timeline_spans_the_logged_times(
             assert times is not None and len(times) == SAMPLES
             assert np.abs(times - expected).max() <= 1_000  # 1 us: float seconds -> ns
         times = contents.components[(f"/world/vehicle{vid}", "Transform3D:translation")].times_ns
+        assert times is not None
         assert times[0] == pytest.approx(to_ns(T0_UNIX_S), abs=1_000)
         assert times[-1] == pytest.approx(to_ns(T0_UNIX_S + (SAMPLES - 1) / RATE_HZ), abs=1_000)
 
@@ -406,7 +408,7 @@ def test_spawn_without_a_display_warns_once_and_keeps_recording(
     assert len(contents.components[("/world/vehicle1", "Transform3D:translation")].rows) == 5
 
 
-def _replace(telemetry: Telemetry, **changes: object) -> Telemetry:
+def _replace(telemetry: Telemetry, **changes: Any) -> Telemetry:
     from dataclasses import replace
 
     return replace(telemetry, **changes)

@@ -35,7 +35,7 @@ from groundstation.security import (
     write_credentials,
     write_private_key,
 )
-from tests.helpers import free_tcp_port
+from tests.helpers import free_tcp_port, latest_telemetry
 from vehicle.interface import Command, CommandKind, CommandReply, Keys, Telemetry, VehicleMode
 from vehicle.zenoh_bridge import VehicleBridge, ZenohSettings
 
@@ -178,12 +178,16 @@ def test_certs_command_writes_a_valid_chain_and_configs(tmp_path: Path) -> None:
 
     assert loadlift(["certs", "--out", str(tmp_path), "--vehicles", "3", "--json"]) == 0
     ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
+    ca_key = ca.public_key()
+    assert isinstance(ca_key, ec.EllipticCurvePublicKey), type(ca_key)  # ECDSA, as Zenoh's TLS
     names = {"groundstation": GROUNDSTATION_NAME}
     names.update({f"vehicle{i}": vehicle_common_name(i) for i in (1, 2, 3)})
     for stem, common_name in names.items():
         cert = x509.load_pem_x509_certificate((tmp_path / f"{stem}.pem").read_bytes())
-        ca.public_key().verify(  # raises if the CA did not sign it
-            cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm)
+        hash_algorithm = cert.signature_hash_algorithm
+        assert hash_algorithm is not None
+        ca_key.verify(  # raises if the CA did not sign it
+            cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(hash_algorithm)
         )
         assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == common_name
         assert stat.S_IMODE((tmp_path / f"{stem}.key").stat().st_mode) == 0o600
@@ -223,7 +227,7 @@ def test_session_without_a_valid_certificate_cannot_reach_the_vehicle(
         deadline = time.monotonic() + 3.0
         while link.latest(1) is None and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert link.latest(1) is not None and link.latest(1).telemetry.seq == 99  # type: ignore[union-attr]
+        assert latest_telemetry(link, 1).seq == 99
 
         intruders = {
             "no client certificate": _session_config(tmp_path, "anon", endpoint, ca, None),
@@ -263,7 +267,7 @@ def test_vehicle_identity_cannot_command_or_speak_for_another_vehicle(
         # The forged puts went out after the control one: an absence, so they get 0.3 s more
         # to arrive (a later control put would change the sample the test checks).
         time.sleep(0.3)
-        assert link.latest(2) is not None and link.latest(2).telemetry.seq == 7  # type: ignore[union-attr]
+        assert latest_telemetry(link, 2).seq == 7
         latest1 = link.latest(1)
         assert latest1 is None or latest1.telemetry.seq < 600
         assert link.bad_messages == 1  # the payload that named vehicle 1 on vehicle 2's key

@@ -76,7 +76,9 @@ def sim_factory() -> Iterator[Callable[..., SimLinkProcess]]:
 
 
 @pytest.fixture
-def sim(request: pytest.FixtureRequest, sim_factory: Callable[..., SimLinkProcess]):
+def sim(
+    request: pytest.FixtureRequest, sim_factory: Callable[..., SimLinkProcess]
+) -> SimLinkProcess:
     """A running SimLink. Parametrize indirectly with a list of CLI args, or a dict
     ``{"args": [...], "vehicles": n}``."""
     param = getattr(request, "param", None) or []
@@ -320,12 +322,16 @@ class MavClient:
     def wait_msg(self, kind: str, pred: Callable[[Any], bool] | None = None, **kw: Any) -> Any:
         return self.wait(kind, pred, **kw).msg
 
-    def wait_statustext(self, contains: str, timeout_s: float = 3.0, since: float | None = None):
+    def wait_statustext(
+        self, contains: str, timeout_s: float = 3.0, since: float | None = None
+    ) -> Any:
         return self.wait_msg(
             "STATUSTEXT", lambda m: contains in m.text, timeout_s=timeout_s, since=since
         )
 
-    def heartbeat(self, system_id: int = 1, timeout_s: float = 3.0, since: float | None = None):
+    def heartbeat(
+        self, system_id: int = 1, timeout_s: float = 3.0, since: float | None = None
+    ) -> Any:
         return self.wait_msg(
             "HEARTBEAT",
             lambda m: m.get_srcSystem() == system_id and m.get_srcComponent() == 1,
@@ -333,7 +339,9 @@ class MavClient:
             since=since,
         )
 
-    def wait_mode(self, mode: tuple[int, int], timeout_s: float = 5.0, since=None) -> Received:
+    def wait_mode(
+        self, mode: tuple[int, int], timeout_s: float = 5.0, since: float | None = None
+    ) -> Received:
         return self.wait(
             "HEARTBEAT",
             lambda m: m.get_srcComponent() == 1 and decode_custom_mode(m.custom_mode) == mode,
@@ -341,7 +349,9 @@ class MavClient:
             since=since,
         )
 
-    def wait_armed(self, armed: bool, timeout_s: float = 5.0, since=None) -> Received:
+    def wait_armed(
+        self, armed: bool, timeout_s: float = 5.0, since: float | None = None
+    ) -> Received:
         flag = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         return self.wait(
             "HEARTBEAT",

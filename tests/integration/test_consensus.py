@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -128,7 +129,7 @@ def leader_plan(
 
 
 def plans(trajectory: SampledTrajectory, start_unix_s: float) -> dict[int, ConsensusPlan]:
-    common = dict(
+    common: dict[str, Any] = dict(
         consensus_id="pair",
         leader_id=LEADER,
         s1_m_s2=2.4,
@@ -146,14 +147,14 @@ def plans(trajectory: SampledTrajectory, start_unix_s: float) -> dict[int, Conse
             offset_ned_m=tuple(OFFSETS[1]),
             leader_weight=1.0,
             neighbours=(),
-            **common,  # type: ignore[arg-type]
+            **common,
         ),
         2: ConsensusPlan(
             vehicle_id=2,
             offset_ned_m=tuple(OFFSETS[2]),
             leader_weight=0.0,
             neighbours=(ConsensusNeighbour(1, 1.0, tuple(OFFSETS[1])),),
-            **common,  # type: ignore[arg-type]
+            **common,
         ),
     }
 

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,14 @@ import pytest
 
 from groundstation.fault_run import PlantLog
 from groundstation.link import FleetLink, GroundZenohSettings
-from tests.helpers import VehicleProcess, free_tcp_port, telemetry_at_rest, wait_until
+from tests.helpers import (
+    SimLinkProcess,
+    VehicleProcess,
+    free_tcp_port,
+    latest_telemetry,
+    telemetry_at_rest,
+    wait_until,
+)
 from vehicle.interface import Command, CommandKind, Keys, SampledTrajectory, VehicleMode
 
 pytestmark = [pytest.mark.integration]
@@ -114,7 +122,7 @@ def _cubic(start: np.ndarray, distance_m: float, duration_s: float) -> SampledTr
 
 @pytest.mark.timeout(240)
 def test_vehicle_killed_plant_holds_then_lands_and_a_restart_reports_without_moving(
-    sim_factory, tmp_path: Path
+    sim_factory: Callable[..., SimLinkProcess], tmp_path: Path
 ) -> None:
     events = tmp_path / "plant.jsonl"
     sim = sim_factory("--events", str(events))
@@ -202,7 +210,8 @@ def test_vehicle_killed_plant_holds_then_lands_and_a_restart_reports_without_mov
             assert window.sum() > 60 and drift.max() <= 0.5
             assert plant_mode_after("OFFBOARD", killed) is None
             assert wait_until(lambda: mode() == VehicleMode.IDLE, 20.0), link.status(1)
-            assert math.isclose(link.latest(1).telemetry.position_ned_m[2], 0.0, abs_tol=0.05)  # type: ignore[union-attr]
+            down_m = latest_telemetry(link, 1).position_ned_m[2]
+            assert math.isclose(down_m, 0.0, abs_tol=0.05)
         finally:
             codes = [v.stop() for v in vehicles]
     assert codes[-1] == 0, vehicles[-1].output

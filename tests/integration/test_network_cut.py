@@ -18,14 +18,14 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from groundstation.fault_run import Observer, PlantLog, recording_check
-from tests.helpers import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
 from tests.integration.test_failsafes import LONG_MISSION
 from vehicle.interface import Keys
 
@@ -66,7 +66,7 @@ def ground_host() -> Iterator[tuple[str, str, str]]:
 
 @pytest.mark.timeout(300)
 def test_ground_station_cut_off_mid_trajectory_holds_lands_and_keeps_the_recording(
-    sim_factory, ground_host: tuple[str, str, str], tmp_path: Path
+    sim_factory: Callable[..., SimLinkProcess], ground_host: tuple[str, str, str], tmp_path: Path
 ) -> None:
     namespace, outside, address = ground_host
     events = tmp_path / "plant.jsonl"

@@ -25,13 +25,14 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from groundstation.fault_run import Observer, PlantLog, recording_check
-from tests.helpers import VehicleProcess, free_tcp_port, wait_until
+from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_until
 from tests.integration.test_failsafes import LONG_MISSION
 from tests.integration.test_network_cut import ground_host  # noqa: F401 (a fixture)
 from vehicle.interface import Keys
@@ -86,7 +87,7 @@ def _dropped(namespace: str) -> int:
 
 @pytest.mark.timeout(300)
 def test_zenoh_link_degraded_mid_trajectory_holds_lands_and_keeps_what_arrived(
-    sim_factory,
+    sim_factory: Callable[..., SimLinkProcess],
     ground_host: tuple[str, str, str],  # noqa: F811
     tmp_path: Path,
 ) -> None:

@@ -20,7 +20,7 @@ import pytest
 
 from groundstation.learning.cli_learn import _learn_lspi
 from groundstation.learning.online import VEHICLE_ID, OnlineStack
-from tests.helpers import wait_until
+from tests.helpers import latest_telemetry, mode_is, status_of, wait_until
 from vehicle.interface import (
     MAGIC,
     SCHEMA_VERSION,
@@ -62,7 +62,7 @@ def test_offset_stream_validated_and_stale_stream_holds(stack: OnlineStack) -> N
     plan = OffsetStreamPlan("validation", max_offset_m=1.0, stale_after_s=0.2)
     reply = link.send(VEHICLE_ID, Command(CommandKind.START_OFFSETS, offsets=plan))
     assert reply.accepted, reply.reason
-    anchor = np.array(link.latest(VEHICLE_ID).telemetry.reference_position_ned_m)  # type: ignore[union-attr]
+    anchor = np.array(latest_telemetry(link, VEHICLE_ID).reference_position_ned_m)
     # A second stream while one runs is refused: it needs the vehicle hovering.
     again = link.send(VEHICLE_ID, Command(CommandKind.START_OFFSETS, offsets=plan))
     assert not again.accepted and "hovering" in again.reason
@@ -89,7 +89,7 @@ def test_offset_stream_validated_and_stale_stream_holds(stack: OnlineStack) -> N
         np.array(references), np.tile(anchor + good, (len(references), 1)), atol=1e-6
     )
     assert wait_until(
-        lambda: link.status(VEHICLE_ID).counters.get("offsets_rejected", 0) == 3,  # type: ignore[union-attr]
+        lambda: status_of(link, VEHICLE_ID).counters.get("offsets_rejected", 0) == 3,
         2.0,
     )
     status = link.status(VEHICLE_ID)
@@ -98,7 +98,7 @@ def test_offset_stream_validated_and_stale_stream_holds(stack: OnlineStack) -> N
 
     # Silence: after stale_after_s the vehicle ends the stream and hovers where it is.
     silent_from = time.monotonic()
-    assert wait_until(lambda: link.status(VEHICLE_ID).mode == VehicleMode.HOVER, 3.0)  # type: ignore[union-attr]
+    assert wait_until(lambda: mode_is(link, VEHICLE_ID, VehicleMode.HOVER), 3.0)
     held_after_s = time.monotonic() - silent_from
     status = link.status(VEHICLE_ID)
     assert status is not None
@@ -107,7 +107,7 @@ def test_offset_stream_validated_and_stale_stream_holds(stack: OnlineStack) -> N
     assert status.counters["offset_streams_stale"] == 1
     assert status.counters["offsets_accepted"] >= 50
     assert 0.15 < held_after_s < 2.0
-    position = np.array(link.latest(VEHICLE_ID).telemetry.position_ned_m)  # type: ignore[union-attr]
+    position = np.array(latest_telemetry(link, VEHICLE_ID).position_ned_m)
     assert np.linalg.norm(position - (anchor + good)) < 0.3  # hovering near its last setpoint
 
 

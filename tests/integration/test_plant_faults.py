@@ -8,20 +8,23 @@ import json
 import math
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from tests.helpers import free_udp_port_block, wait_until
+from tests.helpers import SimLinkProcess, free_udp_port_block, wait_until
+from tests.integration.conftest import Mav, MavClient
 
 pytestmark = pytest.mark.integration
 
 
-def _from_autopilot(m) -> bool:  # type: ignore[no-untyped-def]
+def _from_autopilot(m: Any) -> bool:
     return m.get_srcSystem() == 1 and m.get_srcComponent() == 1
 
 
-def _count(client, kind: str, window_s: float) -> int:  # type: ignore[no-untyped-def]
+def _count(client: MavClient, kind: str, window_s: float) -> int:
     t0 = client.now()
     # A count over a window of time: nothing to await but the window's end.
     time.sleep(window_s)
@@ -35,7 +38,7 @@ def _send_fault(port: int, spec: str) -> str:
         return sock.recv(4096).decode()
 
 
-def _round_trip_s(client, mavlink) -> float:  # type: ignore[no-untyped-def]
+def _round_trip_s(client: MavClient, mavlink: Any) -> float:
     t = client.now()
     ack = client.command_long(
         mavlink.MAV_CMD_REQUEST_MESSAGE, [mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION], timeout_s=2
@@ -46,7 +49,10 @@ def _round_trip_s(client, mavlink) -> float:  # type: ignore[no-untyped-def]
 
 @pytest.mark.timeout(90)
 def test_live_link_faults_loss_latency_and_clear(
-    sim_factory, mav_client_factory, mav, tmp_path: Path
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    mav: Mav,
+    tmp_path: Path,
 ) -> None:
     mavlink = mav.dialect
     port = free_udp_port_block(1)
@@ -94,7 +100,9 @@ def test_live_link_faults_loss_latency_and_clear(
 
 @pytest.mark.timeout(60)
 def test_scheduled_link_fault_applies_at_its_simulated_time(
-    sim_factory, mav_client_factory, tmp_path: Path
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    tmp_path: Path,
 ) -> None:
     events = tmp_path / "events.jsonl"
     sim = sim_factory("--fault", "link:vehicle=1,loss=100@t=1.5", "--events", str(events))
@@ -110,7 +118,7 @@ def test_scheduled_link_fault_applies_at_its_simulated_time(
 
 
 @pytest.mark.timeout(90)
-def test_inject_failure_motor_off_as_px4(sim, gcs, mav) -> None:
+def test_inject_failure_motor_off_as_px4(sim: SimLinkProcess, gcs: MavClient, mav: Mav) -> None:
     mavlink = mav.dialect
     motor_off = [mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_OFF, 1]
     ack = gcs.command_long(mavlink.MAV_CMD_INJECT_FAILURE, motor_off)

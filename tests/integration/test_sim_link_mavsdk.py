@@ -11,6 +11,8 @@ import asyncio
 import json
 import math
 import time
+from collections.abc import AsyncGenerator, Callable
+from typing import TypeVar
 
 import pytest
 from mavsdk.asyncio import Autopilot
@@ -26,10 +28,16 @@ from mavsdk.asyncio.plugins.offboard import (
     VelocityNedYaw,
 )
 from mavsdk.asyncio.plugins.param import ParamAsync
-from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from mavsdk.asyncio.plugins.telemetry import (
+    FlightMode,
+    PositionVelocityNed,
+    Quaternion,
+    TelemetryAsync,
+)
 
 from sim_link.mavlink_endpoint import LOAD_COMPONENT_ID, LOAD_FIELDS
-from tests.helpers import wait_until_async
+from tests.helpers import SimLinkProcess, wait_until_async
+from tests.integration.conftest import Aio, Mav, MavClient
 
 pytestmark = pytest.mark.integration
 
@@ -39,8 +47,10 @@ G = 9.80665
 HOVER_THRUST = (0.6 * G) / (4 * 5.57e-6 * 1500.0**2)
 CABLE_LENGTH_M = 0.6
 
+T = TypeVar("T")
 
-async def _takeoff(aio, action, tel, altitude_m: float) -> None:
+
+async def _takeoff(aio: Aio, action: ActionAsync, tel: TelemetryAsync, altitude_m: float) -> None:
     """Health -> set takeoff altitude -> arm -> takeoff -> HOLD at altitude (settled)."""
     await aio.first_matching(
         tel.subscribe_health(),
@@ -61,12 +71,12 @@ async def _takeoff(aio, action, tel, altitude_m: float) -> None:
     )
 
 
-def _at_rest(samples: int = 25, speed_m_s: float = 0.05):
+def _at_rest(samples: int = 25, speed_m_s: float = 0.05) -> Callable[[PositionVelocityNed], bool]:
     """A predicate for position/velocity samples: true at the end of ``samples`` consecutive
     ones slower than ``speed_m_s`` (0.5 s at MAVSDK's 50 Hz)."""
     run = 0
 
-    def pred(pv) -> bool:
+    def pred(pv: PositionVelocityNed) -> bool:
         nonlocal run
         v = pv.velocity
         run = run + 1 if math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < speed_m_s else 0
@@ -75,11 +85,11 @@ def _at_rest(samples: int = 25, speed_m_s: float = 0.05):
     return pred
 
 
-async def _position(tel):
+async def _position(tel: TelemetryAsync) -> PositionVelocityNed:
     return await anext_value(tel.subscribe_position_velocity_ned())
 
 
-async def anext_value(agen):
+async def anext_value(agen: AsyncGenerator[T, None]) -> T:
     try:
         return await asyncio.wait_for(agen.__anext__(), 3.0)
     finally:
@@ -87,7 +97,7 @@ async def anext_value(agen):
 
 
 @pytest.mark.timeout(90)
-def test_connect_health_takeoff(sim, aio) -> None:
+def test_connect_health_takeoff(sim: SimLinkProcess, aio: Aio) -> None:
     altitude_m = 1.5
 
     async def scenario() -> dict:
@@ -145,11 +155,11 @@ def test_connect_health_takeoff(sim, aio) -> None:
     assert modes[-1] == FlightMode.HOLD
 
 
-def _yaw_deg(q) -> float:
+def _yaw_deg(q: Quaternion) -> float:
     return math.degrees(math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y**2 + q.z**2)))
 
 
-def _euler_deg(q) -> tuple[float, float, float]:
+def _euler_deg(q: Quaternion) -> tuple[float, float, float]:
     roll = math.atan2(2 * (q.w * q.x + q.y * q.z), 1 - 2 * (q.x**2 + q.y**2))
     pitch = math.asin(max(-1.0, min(1.0, 2 * (q.w * q.y - q.z * q.x))))
     return math.degrees(roll), math.degrees(pitch), _yaw_deg(q)
@@ -162,9 +172,9 @@ def _wrap_deg(a: float) -> float:
 class _Recorder:
     """Keeps the newest telemetry in the background (position/velocity, attitude, mode)."""
 
-    def __init__(self, tel) -> None:
-        self.pv: list[tuple[float, object]] = []
-        self.att: list[tuple[float, object]] = []
+    def __init__(self, tel: TelemetryAsync) -> None:
+        self.pv: list[tuple[float, PositionVelocityNed]] = []
+        self.att: list[tuple[float, Quaternion]] = []
         self.modes: list[tuple[float, FlightMode]] = []
         self._tasks = [
             asyncio.create_task(self._run(tel.subscribe_position_velocity_ned(), self.pv)),
@@ -172,19 +182,19 @@ class _Recorder:
             asyncio.create_task(self._modes(tel.subscribe_flight_mode())),
         ]
 
-    async def _run(self, agen, sink) -> None:
+    async def _run(self, agen: AsyncGenerator[T, None], sink: list[tuple[float, T]]) -> None:
         async for value in agen:
             sink.append((time.monotonic(), value))
 
-    async def _modes(self, agen) -> None:
+    async def _modes(self, agen: AsyncGenerator[FlightMode, None]) -> None:
         async for mode in agen:
             if not self.modes or self.modes[-1][1] != mode:
                 self.modes.append((time.monotonic(), mode))
 
-    def since(self, sink, t0: float, t1: float = math.inf) -> list:
+    def since(self, sink: list[tuple[float, T]], t0: float, t1: float = math.inf) -> list[T]:
         return [v for t, v in sink if t0 <= t <= t1]
 
-    def last_pv(self):
+    def last_pv(self) -> PositionVelocityNed:
         return self.pv[-1][1]
 
     async def at_rest(
@@ -214,7 +224,7 @@ class _Recorder:
             await asyncio.sleep(0.02)
         raise AssertionError(f"not at rest within {timeout_s} s")
 
-    async def until(self, pred, timeout_s: float) -> float:
+    async def until(self, pred: Callable[[PositionVelocityNed], bool], timeout_s: float) -> float:
         """Wait for a position/velocity sample from now on that ``pred`` accepts; its time."""
         since, seen = time.monotonic(), 0
         deadline = since + timeout_s
@@ -232,7 +242,7 @@ class _Recorder:
 
 
 @pytest.mark.timeout(120)
-def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
+def test_offboard_position_velocity_attitude_rates(sim: SimLinkProcess, aio: Aio) -> None:
     async def scenario() -> dict:
         out: dict = {}
         async with aio.drone(sim.ports.offboard_remote()) as (_sdk, drone):
@@ -357,7 +367,7 @@ def test_offboard_position_velocity_attitude_rates(sim, aio) -> None:
 
 
 @pytest.mark.timeout(90)
-def test_offboard_position_yaw_step_turns_like_px4(sim, aio) -> None:
+def test_offboard_position_yaw_step_turns_like_px4(sim: SimLinkProcess, aio: Aio) -> None:
     """Issue 16: a position setpoint with yaw 90 deg, as PX4's offboard tests send it. The yaw
     demand saturates the rotors at hover (about 12 % thrust); PX4's allocation turns with the
     yaw that fits, so the heading gets there and the position holds."""
@@ -415,7 +425,9 @@ def test_offboard_position_yaw_step_turns_like_px4(sim, aio) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_offboard_refused_without_setpoints(sim, gcs, aio, mav) -> None:
+def test_offboard_refused_without_setpoints(
+    sim: SimLinkProcess, gcs: MavClient, aio: Aio, mav: Mav
+) -> None:
     mavlink = mav.dialect
     rejected = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 
@@ -453,7 +465,9 @@ def test_offboard_refused_without_setpoints(sim, gcs, aio, mav) -> None:
 
 
 @pytest.mark.timeout(90)
-def test_offboard_loss_failsafe_hold_then_land(sim, gcs, aio, mav) -> None:
+def test_offboard_loss_failsafe_hold_then_land(
+    sim: SimLinkProcess, gcs: MavClient, aio: Aio, mav: Mav
+) -> None:
     """The setpoint stream stops abruptly: OFFBOARD -> AUTO_LOITER after COM_OF_LOSS_T, the
     position holds, AUTO_LAND after COM_OBL_LAND_T, then it lands and disarms."""
     mavlink = mav.dialect
@@ -527,7 +541,7 @@ def test_offboard_loss_failsafe_hold_then_land(sim, gcs, aio, mav) -> None:
 
 
 @pytest.mark.timeout(90)
-def test_load_state_debug_float_array(sim, aio) -> None:
+def test_load_state_debug_float_array(sim: SimLinkProcess, aio: Aio) -> None:
     index = {name: i for i, name in enumerate(LOAD_FIELDS)}
 
     async def scenario() -> dict:

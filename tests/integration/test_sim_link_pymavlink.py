@@ -12,10 +12,13 @@ import math
 import random
 import socket
 import time
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
-from tests.helpers import wait_until
+from tests.helpers import SimLinkProcess, wait_until
+from tests.integration.conftest import Mav, MavClient
 
 pytestmark = pytest.mark.integration
 
@@ -35,11 +38,20 @@ PX4_MODES = {
 }
 
 
-def _from_autopilot(system_id: int = 1):
+def _from_autopilot(system_id: int = 1) -> Callable[[Any], bool]:
     return lambda m: m.get_srcSystem() == system_id and m.get_srcComponent() == 1
 
 
-def _rate_hz(client, kind: str, window_s: float, system_id: int = 1) -> float:
+def _field_is(field: str, value: object) -> Callable[[Any], bool]:
+    """A predicate for messages whose ``field`` equals ``value`` (bound now, not at call)."""
+    return lambda m: bool(getattr(m, field) == value)
+
+
+def _text_contains(part: str) -> Callable[[Any], bool]:
+    return lambda m: part in m.text
+
+
+def _rate_hz(client: MavClient, kind: str, window_s: float, system_id: int = 1) -> float:
     t0 = client.now()
     # A rate is a count over a window of time: nothing to await but the window's end.
     time.sleep(window_s)
@@ -49,7 +61,7 @@ def _rate_hz(client, kind: str, window_s: float, system_id: int = 1) -> float:
     return (len(got) - 1) / (got[-1].t - got[0].t)
 
 
-def _take_off(gcs, mav, altitude_m: float = 1.5) -> tuple[float, float, float]:
+def _take_off(gcs: MavClient, mav: Mav, altitude_m: float = 1.5) -> tuple[float, float, float]:
     """Arm, NAV_TAKEOFF to ``altitude_m`` (via MIS_TAKEOFF_ALT), wait for AUTO_LOITER, settle."""
     mavlink = mav.dialect
     assert gcs.param_set("MIS_TAKEOFF_ALT", altitude_m).param_value == pytest.approx(altitude_m)
@@ -69,7 +81,9 @@ def _take_off(gcs, mav, altitude_m: float = 1.5) -> tuple[float, float, float]:
 
 
 @pytest.mark.timeout(60)
-def test_heartbeat_identifies_a_px4_quadrotor(sim, gcs, mav) -> None:
+def test_heartbeat_identifies_a_px4_quadrotor(
+    sim: SimLinkProcess, gcs: MavClient, mav: Mav
+) -> None:
     mavlink = mav.dialect
     t0 = gcs.now()
     beats = gcs.wait_count("HEARTBEAT", 4, _from_autopilot(1), timeout_s=6.0, since=t0)
@@ -97,7 +111,9 @@ def test_heartbeat_identifies_a_px4_quadrotor(sim, gcs, mav) -> None:
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("sim", [{"vehicles": 2}], indirect=True)
-def test_two_vehicles_have_their_own_system_ids_and_ports(sim, mav, mav_client_factory) -> None:
+def test_two_vehicles_have_their_own_system_ids_and_ports(
+    sim: SimLinkProcess, mav: Mav, mav_client_factory: Callable[..., MavClient]
+) -> None:
     ports = sim.ports
     start_line = sim.wait_for_start()
     for i in range(2):
@@ -135,7 +151,9 @@ def test_two_vehicles_have_their_own_system_ids_and_ports(sim, mav, mav_client_f
 
 
 @pytest.mark.timeout(60)
-def test_every_command_long_is_acknowledged(sim, gcs, mav, mav_client_factory) -> None:
+def test_every_command_long_is_acknowledged(
+    sim: SimLinkProcess, gcs: MavClient, mav: Mav, mav_client_factory: Callable[..., MavClient]
+) -> None:
     mavlink = mav.dialect
     ok = mavlink.MAV_RESULT_ACCEPTED
 
@@ -204,7 +222,7 @@ def test_every_command_long_is_acknowledged(sim, gcs, mav, mav_client_factory) -
 
 
 @pytest.mark.timeout(60)
-def test_parameters_read_set_and_list(sim, gcs, mav) -> None:
+def test_parameters_read_set_and_list(sim: SimLinkProcess, gcs: MavClient, mav: Mav) -> None:
     mavlink = mav.dialect
     real32 = mavlink.MAV_PARAM_TYPE_REAL32
 
@@ -228,7 +246,7 @@ def test_parameters_read_set_and_list(sim, gcs, mav) -> None:
         t = gcs.now()
         gcs.send(mavlink.MAVLink_param_request_read_message(1, 1, m.param_id.encode(), -1))
         echo = gcs.wait_msg(
-            "PARAM_VALUE", lambda v, m=m: v.param_id == m.param_id, timeout_s=1.0, since=t
+            "PARAM_VALUE", _field_is("param_id", m.param_id), timeout_s=1.0, since=t
         )
         assert (echo.param_index, echo.param_type) == (index, real32)
         assert echo.param_value == pytest.approx(m.param_value)
@@ -250,7 +268,7 @@ def test_parameters_read_set_and_list(sim, gcs, mav) -> None:
         gcs.send(mavlink.MAVLink_param_set_message(1, 1, name.encode(), value, real32))
         warned = gcs.wait("STATUSTEXT", lambda m: "Param set rejected" in m.text, 3.0, since=t)
         gcs.round_trip()  # an echo of the set would have arrived before this answer
-        assert not gcs.select("PARAM_VALUE", lambda m, n=name: m.param_id == n, since=t)
+        assert not gcs.select("PARAM_VALUE", _field_is("param_id", name), since=t)
         gcs.wait_sim_clock(warned.t, 1.0)  # the sim sends one warning a second per kind
     t = gcs.now()
     gcs.send(mavlink.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
@@ -258,7 +276,7 @@ def test_parameters_read_set_and_list(sim, gcs, mav) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_forced_disarm_in_the_air(sim, gcs, mav) -> None:
+def test_forced_disarm_in_the_air(sim: SimLinkProcess, gcs: MavClient, mav: Mav) -> None:
     mavlink = mav.dialect
     _take_off(gcs, mav, 1.5)
 
@@ -284,7 +302,7 @@ def test_forced_disarm_in_the_air(sim, gcs, mav) -> None:
     )
 
 
-def _bad_frames_in(datagram: bytes, mavlink) -> int:
+def _bad_frames_in(datagram: bytes, mavlink: Any) -> int:
     """How many bad frames a fresh robust parser finds in one datagram, counting an incomplete
     trailing frame as one (a MAVLink frame never spans UDP datagrams)."""
     parser = mavlink.MAVLink(None)
@@ -295,7 +313,9 @@ def _bad_frames_in(datagram: bytes, mavlink) -> int:
 
 
 @pytest.mark.timeout(90)
-def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_factory) -> None:
+def test_bad_input_is_dropped_counted_and_harmless(
+    sim: SimLinkProcess, gcs: MavClient, mav: Mav, mav_client_factory: Callable[..., MavClient]
+) -> None:
     """Garbage on the offboard link while the vehicle hovers in offboard on setpoints streamed
     over the ground-control link: nothing moves it, the process keeps answering, and the stats
     at SIGINT count what was sent."""
@@ -314,7 +334,7 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
     hold = gcs.position()  # settled in offboard
     t_garbage = gcs.now()
 
-    def answers(client) -> bool:
+    def answers(client: MavClient) -> bool:
         ack = client.command_long(
             mavlink.MAV_CMD_REQUEST_MESSAGE,
             [mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION],
@@ -381,7 +401,7 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
     ]
     for message, reason, _ in bad_setpoints:
         t = offboard.send(message)
-        text = gcs.wait("STATUSTEXT", lambda m, r=reason: r in m.text, timeout_s=2.0, since=t)
+        text = gcs.wait("STATUSTEXT", _text_contains(reason), timeout_s=2.0, since=t)
         assert "rejected" in text.msg.text.lower(), text.msg.text
         gcs.wait_sim_clock(text.t, 1.0)  # the sim sends at most one such warning per second
     flood = 200  # and a burst of the NaN one
@@ -440,7 +460,9 @@ def test_bad_input_is_dropped_counted_and_harmless(sim, gcs, mav, mav_client_fac
 
 
 @pytest.mark.timeout(60)
-def test_timesync_requests_are_answered_like_px4(sim, gcs, mav) -> None:
+def test_timesync_requests_are_answered_like_px4(
+    sim: SimLinkProcess, gcs: MavClient, mav: Mav
+) -> None:
     """PX4 answers TIMESYNC (tc1 = 0) with its clock in tc1 and the request's ts1; the vehicle
     times these round trips to fly ahead of the link latency, and follows the autopilot's clock
     with them. An answer is not answered."""
@@ -448,7 +470,7 @@ def test_timesync_requests_are_answered_like_px4(sim, gcs, mav) -> None:
     for ts1 in (123_456_789, 987_654_321):
         t = gcs.now()
         gcs.send(mavlink.MAVLink_timesync_message(0, ts1))
-        reply = gcs.wait_msg("TIMESYNC", lambda m, ts1=ts1: m.ts1 == ts1, since=t, timeout_s=2.0)
+        reply = gcs.wait_msg("TIMESYNC", _field_is("ts1", ts1), since=t, timeout_s=2.0)
         assert reply.tc1 > 0 and reply.get_srcSystem() == 1
         # Its clock in ns since boot, as PX4's (hrt, the simulator's in lockstep): the clock
         # of time_boot_ms. The GCS link streams ATTITUDE at 20 Hz: one within 0.1 s of it.

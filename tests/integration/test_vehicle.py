@@ -24,6 +24,7 @@ from vehicle.interface import (
     SCHEMA_VERSION,
     Command,
     CommandKind,
+    CommandReply,
     Keys,
     MessageType,
     SampledTrajectory,
@@ -51,7 +52,7 @@ class Stack:
     def at_rest(self, timeout_s: float = 10.0) -> bool:
         return telemetry_at_rest(self.link, 1, timeout_s)
 
-    def command(self, command: Command, timeout_s: float = 10.0):  # type: ignore[no-untyped-def]
+    def command(self, command: Command, timeout_s: float = 10.0) -> CommandReply:
         return self.link.send(1, command, timeout_s)
 
     def hover(self, altitude_m: float = 1.5) -> None:
@@ -107,7 +108,9 @@ def cubic_trajectory(
 
 
 @pytest.mark.timeout(180)
-def test_flies_a_trajectory_within_px4_offboard_tolerance(stack_factory) -> None:
+def test_flies_a_trajectory_within_px4_offboard_tolerance(
+    stack_factory: Callable[..., Stack],
+) -> None:
     stack = stack_factory()
     stack.hover(1.5)
     start = stack.position()
@@ -139,7 +142,9 @@ def _raw_command(body: object) -> bytes:
 
 
 @pytest.mark.timeout(180)
-def test_rejects_malformed_and_out_of_range_input_with_reasons(stack_factory) -> None:
+def test_rejects_malformed_and_out_of_range_input_with_reasons(
+    stack_factory: Callable[..., Stack],
+) -> None:
     stack = stack_factory("--max-speed-m-s", "2.0")
     stack.hover(1.5)
     before = stack.position()
@@ -228,7 +233,9 @@ def test_rejects_malformed_and_out_of_range_input_with_reasons(stack_factory) ->
 
 
 @pytest.mark.timeout(180)
-def test_ground_station_loss_holds_within_a_second_then_lands(stack_factory) -> None:
+def test_ground_station_loss_holds_within_a_second_then_lands(
+    stack_factory: Callable[..., Stack],
+) -> None:
     stack = stack_factory("--groundstation-timeout-s", "1.0", "--land-delay-s", "3")
     stack.hover(1.5)
     start = stack.position()
@@ -260,7 +267,9 @@ def test_ground_station_loss_holds_within_a_second_then_lands(stack_factory) -> 
 
 
 @pytest.mark.timeout(180)
-def test_attitude_mode_flies_the_trajectory_from_the_vehicles_outer_loop(stack_factory) -> None:
+def test_attitude_mode_flies_the_trajectory_from_the_vehicles_outer_loop(
+    stack_factory: Callable[..., Stack],
+) -> None:
     stack = stack_factory("--attitude-mode")
     stack.hover(1.5)
     start = stack.position()

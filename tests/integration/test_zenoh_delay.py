@@ -20,11 +20,12 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from tests.helpers import VehicleProcess, free_tcp_port, wait_tcp_accepts
+from tests.helpers import SimLinkProcess, VehicleProcess, free_tcp_port, wait_tcp_accepts
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
@@ -110,7 +111,7 @@ class DelayRelay:
 
 @pytest.mark.timeout(240)
 def test_a_mission_flies_over_a_delayed_zenoh_link_without_a_failsafe(
-    sim_factory, tmp_path: Path
+    sim_factory: Callable[..., SimLinkProcess], tmp_path: Path
 ) -> None:
     sim = sim_factory()
     ground_port = free_tcp_port()

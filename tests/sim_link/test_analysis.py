@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,12 +28,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def adaptive_runs() -> dict[str, dict]:
+def adaptive_runs() -> dict[str, dict[str, Any]]:
     return {load: cog_step("adaptive-fl", load) for load in ("none", "slung", "fixed")}
 
 
 @pytest.mark.parametrize("load", ["none", "slung"])
-def test_adaptive_fl_meets_the_cog_step_targets(adaptive_runs, load: str) -> None:
+def test_adaptive_fl_meets_the_cog_step_targets(
+    adaptive_runs: dict[str, dict[str, Any]], load: str
+) -> None:
     result = adaptive_runs[load]
     assert result["stable"]
     assert result["cog_after_m"] == pytest.approx([0.02, 0.02, 0.0])
@@ -41,7 +44,9 @@ def test_adaptive_fl_meets_the_cog_step_targets(adaptive_runs, load: str) -> Non
     assert result["cog_estimate_max_abs_m"] <= 0.05
 
 
-def test_off_centre_fixed_load_is_learnt_in_the_observable_axes(adaptive_runs) -> None:
+def test_off_centre_fixed_load_is_learnt_in_the_observable_axes(
+    adaptive_runs: dict[str, dict[str, Any]],
+) -> None:
     result = adaptive_runs["fixed"]
     assert result["stable"] and result["position_error_rms_last_5s_m"] <= 0.05
     # The combined CoG: the slipped battery plus 0.1 kg at (3, -3, 5) cm.
@@ -54,7 +59,9 @@ def test_off_centre_fixed_load_is_learnt_in_the_observable_axes(adaptive_runs) -
     assert result["cog_estimate_error_fraction"] > 0.2
 
 
-def test_fl_and_lead_lag_fail_where_adaptive_fl_holds(adaptive_runs) -> None:
+def test_fl_and_lead_lag_fail_where_adaptive_fl_holds(
+    adaptive_runs: dict[str, dict[str, Any]],
+) -> None:
     reference = adaptive_runs["none"]["position_error_rms_last_5s_m"]
     for controller in ("fl", "lead-lag"):
         for load in ("none", "slung"):
@@ -68,7 +75,7 @@ def test_fl_and_lead_lag_fail_where_adaptive_fl_holds(adaptive_runs) -> None:
     assert cascade["stable"]
 
 
-def test_cog_step_plots_the_seed_figures(tmp_path) -> None:
+def test_cog_step_plots_the_seed_figures(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     path = tmp_path / "cog.png"
     result = cog_step("adaptive-fl", "none", duration_s=8.0, plot_path=path)
@@ -87,9 +94,8 @@ def test_nominal_hover_is_stable(controller: str) -> None:
 
 def test_linearization_predicts_the_growth_in_simulation() -> None:
     """Cross-check: an unstable point's max Re(lambda) is the rate a tiny perturbation grows."""
-    plant = dataclasses.replace(
-        hummingbird, inertia_kg_m2=tuple(0.1 * v for v in hummingbird.inertia_kg_m2)
-    )
+    ixx, iyy, izz = hummingbird.inertia_kg_m2
+    plant = dataclasses.replace(hummingbird, inertia_kg_m2=(0.1 * ixx, 0.1 * iyy, 0.1 * izz))
     lin = hover_eigenvalues("lead-lag", params=plant, model_params=hummingbird)
     assert lin.max_real_part > 3.0
     vehicle = scenarios.hovering_vehicle("lead-lag", params=plant, model_params=hummingbird)
@@ -106,7 +112,7 @@ def test_linearization_predicts_the_growth_in_simulation() -> None:
     assert np.log(late / early) / 0.6 == pytest.approx(lin.max_real_part, rel=0.1)
 
 
-def test_stability_grid_finds_the_boundary(tmp_path) -> None:
+def test_stability_grid_finds_the_boundary(tmp_path: Path) -> None:
     plot = tmp_path / "stability.png"
     pytest.importorskip("matplotlib")
     result = stability_grid(
@@ -127,7 +133,7 @@ def test_stability_grid_finds_the_boundary(tmp_path) -> None:
     assert cascade["nominal"]["stable"] and cascade["status"] == [["stable", "stable"]]
 
 
-def test_tune_reduces_the_cost_and_keeps_the_loop_stable(tmp_path) -> None:
+def test_tune_reduces_the_cost_and_keeps_the_loop_stable(tmp_path: Path) -> None:
     output = tmp_path / "gains.json"
     result = tune("lead-lag", axes=["roll", "x"], max_evaluations_per_axis=25, output_path=output)
     assert result["cost_after"] < result["cost_before"]
@@ -159,7 +165,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _run(argv: list[str], capsys) -> tuple[int, dict | None, str]:
+def _run(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> tuple[int, dict[str, Any] | None, str]:
     args = _parser().parse_args(argv)
     code = args.handler(args)
     captured = capsys.readouterr()
@@ -168,7 +176,9 @@ def _run(argv: list[str], capsys) -> tuple[int, dict | None, str]:
     return code, payload, captured.err
 
 
-def test_cli_glue_under_an_argparse_tree(capsys, tmp_path) -> None:
+def test_cli_glue_under_an_argparse_tree(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     code, payload, _ = _run(["analyze", "cog", "--controller", "adaptive-fl", "--json"], capsys)
     assert code == 0 and payload is not None
     assert payload["controller"] == "adaptive-fl" and payload["load"] == "none"
@@ -197,7 +207,7 @@ def test_cli_glue_under_an_argparse_tree(capsys, tmp_path) -> None:
         _parser().parse_args(["analyze", "cog", "--controller", "pid"])
 
 
-def test_stability_cli_prints_the_grid_and_json(capsys) -> None:
+def test_stability_cli_prints_the_grid_and_json(capsys: pytest.CaptureFixture[str]) -> None:
     code, payload, _ = _run(["analyze", "stability", "--controller", "cascade", "--json"], capsys)
     assert code == 0 and payload is not None
     assert payload["nominal"]["stable"]

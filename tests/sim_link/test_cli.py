@@ -35,7 +35,7 @@ def test_sim_link_rejects_bad_arguments_naming_the_field() -> None:
     assert result.returncode == 2 and "cable_length_m must be > 0" in result.stderr
 
 
-def test_sim_link_runs_headless_for_a_duration_and_exits_cleanly(tmp_path) -> None:
+def test_sim_link_runs_headless_for_a_duration_and_exits_cleanly(tmp_path: Path) -> None:
     result = run(
         "-m",
         "sim_link",

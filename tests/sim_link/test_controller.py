@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -11,9 +12,10 @@ from sim_link.autopilot import controller as ctl
 from sim_link.autopilot.vehicle_sim import BatchRollout, SimulatedVehicle, trajectory_setpoints
 from sim_link.physics import REFERENCE_SLUNG_LOAD, FixedLoad, hummingbird
 from sim_link.physics import dynamics as dyn
+from sim_link.physics.params import Load
 
 
-def hovering(load=REFERENCE_SLUNG_LOAD) -> SimulatedVehicle:
+def hovering(load: Load | None = REFERENCE_SLUNG_LOAD) -> SimulatedVehicle:
     vehicle = SimulatedVehicle(hummingbird, load)
     vehicle.reset((0.0, 0.0, -1.5))
     vehicle.state_vector[dyn.ROTOR0 : dyn.ROTOR0 + 4] = vehicle.plant.hover_rotor_speed_rad_s()
@@ -28,7 +30,7 @@ def position_setpoint(north: float, east: float, down: float, yaw: float = 0.0) 
 
 
 @pytest.mark.parametrize("load", [None, REFERENCE_SLUNG_LOAD, FixedLoad(0.1, (0.0, 0.0, 0.05))])
-def test_holds_hover_with_any_load(load) -> None:
+def test_holds_hover_with_any_load(load: Load | None) -> None:
     vehicle = hovering(load)
     vehicle.set_setpoint(position_setpoint(0.0, 0.0, -1.5))
     vehicle.advance(5000)
@@ -176,7 +178,9 @@ def _wrench(thrusts: np.ndarray) -> np.ndarray:
 ROTOR_THRUST_MAX_N = hummingbird.thrust_coefficient_n_s2 * hummingbird.rotor_speed_max_rad_s**2
 
 
-def _allocated(thrust_n: float, torque_n_m, airmode: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def _allocated(
+    thrust_n: float, torque_n_m: Sequence[float], airmode: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     c = ctl.pack_controller(hummingbird, ctl.ControllerGains(airmode=airmode))
     thrusts = np.empty(4)
     ctl.allocate(c, thrust_n, np.asarray(torque_n_m, dtype=float), thrusts)

@@ -7,6 +7,9 @@ from __future__ import annotations
 import json
 import math
 import socket
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -22,6 +25,7 @@ from sim_link.autopilot.vehicle_sim import BatchRollout, SimulatedVehicle, traje
 from sim_link.mavlink_endpoint import COG_ESTIMATE_NAME, Home, VehicleEndpoint
 from sim_link.physics import REFERENCE_SLUNG_LOAD, hummingbird
 from sim_link.physics import dynamics as dyn
+from sim_link.physics.params import Load
 from sim_link.world import WorldConfig
 from tests.helpers import free_udp_port_block
 
@@ -29,7 +33,10 @@ KINDS = [k.value for k in ControllerKind]
 
 
 def hovering(
-    controller: str, load=None, cog_offset_m=(0.0, 0.0, 0.0), **kwargs
+    controller: str,
+    load: Load | None = None,
+    cog_offset_m: Sequence[float] = (0.0, 0.0, 0.0),
+    **kwargs: Any,
 ) -> SimulatedVehicle:
     vehicle = SimulatedVehicle(
         hummingbird, load, cog_offset_m, controller=controller, ground_z_ned_m=None, **kwargs
@@ -48,7 +55,7 @@ def position_setpoint(north: float, east: float, down: float, yaw: float = 0.0) 
 
 @pytest.mark.parametrize("load", [None, REFERENCE_SLUNG_LOAD], ids=["no-load", "slung"])
 @pytest.mark.parametrize("controller", KINDS)
-def test_every_controller_holds_hover_and_tracks_a_step(controller: str, load) -> None:
+def test_every_controller_holds_hover_and_tracks_a_step(controller: str, load: Load | None) -> None:
     vehicle = hovering(controller, load)
     vehicle.set_setpoint(position_setpoint(0.0, 0.0, -1.5))
     vehicle.advance(5000)
@@ -84,22 +91,30 @@ def test_attitude_setpoints_are_flown_by_the_law(controller: str) -> None:
     assert state.velocity_ned_m_s[0] > 0.7  # g tan(5 deg) ~ 0.86 m/s^2 for ~1.4 s
 
 
-def run_cog_step(controller: str, load=None, cog_after=(0.02, 0.02, 0.0), **kwargs):
+def run_cog_step(
+    controller: str,
+    load: Load | None = None,
+    cog_after: Sequence[float] = (0.02, 0.02, 0.0),
+    **kwargs: Any,
+) -> tuple[np.ndarray, list[tuple[float, float, float] | None], SimulatedVehicle]:
     """Hover 5 s, move the CoG, hover 10 s more; returns (errors after the step, estimates)."""
     vehicle = hovering(controller, load, **kwargs)
     vehicle.set_setpoint(position_setpoint(0.0, 0.0, -1.5))
     vehicle.advance(5000)
     vehicle.set_cog_offset(cog_after)
-    errors, estimates = [], []
+    errors: list[float] = []
+    estimates: list[tuple[float, float, float] | None] = []  # None: the law estimates none
     for _ in range(1000):
         vehicle.advance(10)
-        errors.append(np.linalg.norm(np.array(vehicle.state.position_ned_m) - (0.0, 0.0, -1.5)))
+        errors.append(
+            float(np.linalg.norm(np.array(vehicle.state.position_ned_m) - (0.0, 0.0, -1.5)))
+        )
         estimates.append(vehicle.cog_estimate_m)
     return np.array(errors), estimates, vehicle
 
 
 @pytest.mark.parametrize("load", [None, REFERENCE_SLUNG_LOAD], ids=["no-load", "slung"])
-def test_adaptive_estimate_converges_on_a_cog_step_and_stays_in_its_box(load) -> None:
+def test_adaptive_estimate_converges_on_a_cog_step_and_stays_in_its_box(load: Load | None) -> None:
     errors, estimates, vehicle = run_cog_step("adaptive-fl", load)
     true = np.array([0.02, 0.02, 0.0])
     final = np.array(estimates[-1])
@@ -119,7 +134,8 @@ def test_adaptive_estimate_is_projected_onto_its_bounds() -> None:
     # Beyond the default 5 cm box the estimate stops at the box, and the flight stays bounded.
     errors, estimates, _ = run_cog_step("adaptive-fl", cog_after=(0.07, 0.0, 0.0))
     assert np.max(np.abs(np.array(estimates))) <= 0.05 + 1e-12
-    assert estimates[-1][0] == pytest.approx(0.05)
+    last = estimates[-1]
+    assert last is not None and last[0] == pytest.approx(0.05)
     assert np.all(np.isfinite(errors)) and np.max(errors) < 1.0
 
 
@@ -160,8 +176,9 @@ def test_gains_are_validated_and_must_fit_the_controller() -> None:
         LeadLag(1.0, 5.0, 2.0)
     with pytest.raises(ValueError, match="kp_z"):
         fl.FeedbackLinearizationGains(kp_z=-1.0)
+    two_values: Any = (0.05, 0.05)  # the wrong length on purpose: the runtime check is tested
     with pytest.raises(ValueError, match="cog_bound_m"):
-        fl.AdaptiveFlGains(cog_bound_m=(0.05, 0.05))
+        fl.AdaptiveFlGains(cog_bound_m=two_values)
     with pytest.raises(ValueError, match="takes LeadLagGains"):
         pack_law(ControllerKind.LEAD_LAG, hummingbird, ctl.ControllerGains(), fl.AdaptiveFlGains())
     with pytest.raises(ValueError, match="controller must be one of"):
@@ -179,7 +196,7 @@ def test_lyapunov_weights_match_the_closed_form() -> None:
     assert p22 == pytest.approx((q[0] / kp + q[1]) / (2 * kd))
 
 
-def test_world_config_and_cli_select_the_controller(tmp_path) -> None:
+def test_world_config_and_cli_select_the_controller(tmp_path: Path) -> None:
     assert WorldConfig().controller == ControllerKind.CASCADE
     config = config_from_args(["--controller", "adaptive-fl"])
     assert config.controller == ControllerKind.ADAPTIVE_FL

@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -88,7 +89,7 @@ def test_every_airframe_parameter_is_documented_with_its_value() -> None:
 
 
 @contextmanager
-def _world(**overrides: object) -> Iterator[tuple[HilWorld, socket.socket, socket.socket]]:
+def _world(**overrides: Any) -> Iterator[tuple[HilWorld, socket.socket, socket.socket]]:
     """A HIL world on free ports with a client in PX4's place and a UDP socket in the vehicle
     process's place (where the load goes)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
@@ -99,7 +100,7 @@ def _world(**overrides: object) -> Iterator[tuple[HilWorld, socket.socket, socke
     config = HilConfig(
         hil_port_base=tcp_port,
         load_port_base=vehicle.getsockname()[1],
-        **overrides,  # type: ignore[arg-type]
+        **overrides,
     )
     stop = threading.Event()
     with HilWorld(config) as world:
@@ -115,8 +116,8 @@ def _world(**overrides: object) -> Iterator[tuple[HilWorld, socket.socket, socke
             vehicle.close()
 
 
-def _read(client: socket.socket, parser: mavlink.MAVLink, seconds: float) -> list:
-    messages = []
+def _read(client: socket.socket, parser: mavlink.MAVLink, seconds: float) -> list[Any]:
+    messages: list[Any] = []  # pymavlink messages
     client.settimeout(0.05)
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
@@ -226,7 +227,8 @@ def test_a_shared_payload_fleet_flies_on_outside_rotor_commands() -> None:
     vehicles = make_vehicles(config)
     from sim_link.autopilot.payload_fleet import PayloadFleet
 
-    fleet = PayloadFleet(vehicles, config.shared_payload)  # type: ignore[arg-type]
+    assert config.shared_payload is not None
+    fleet = PayloadFleet(vehicles, config.shared_payload)
     share_kg = 0.5 + 0.2 / 4
     hover = math.sqrt(share_kg * 9.80665 / (4 * hummingbird.thrust_coefficient_n_s2))
     commands = np.full((4, 4), 1.5 * hover)

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import re
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import pytest
@@ -29,11 +30,7 @@ from sim_link.physics import (
 )
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import combine_rigid_body
-
-try:
-    from tests.sim_link import reference_multibody as ref
-except ImportError:  # when tests/ is not a package, pytest puts this directory on sys.path
-    import reference_multibody as ref  # type: ignore[no-redef]
+from tests.sim_link import reference_multibody as ref
 
 G = GRAVITY_M_S2
 DT = 1e-3
@@ -285,7 +282,7 @@ _TORQUE_OMEGA = 2.0 * math.pi * np.array([0.5, 0.35, 0.25])  # rad/s
 
 def agreement_scenario(
     params: QuadrotorParams, load: SlungLoad, cog: Sequence[float]
-) -> tuple[Wrench, dict[str, tuple[float, ...]]]:
+) -> tuple[Wrench, dict[str, Any]]:
     """Thrust around hover +-10 %, sinusoidal torques on all axes, load swinging from the start.
 
     The initial body rates make the torque-driven attitude oscillation zero-mean (rate
@@ -302,7 +299,8 @@ def agreement_scenario(
 
     inertia = np.array(params.inertia_kg_m2)
     rates = -_TORQUE_AMPLITUDE / (inertia * _TORQUE_OMEGA)
-    initial = {
+    # Keyword arguments of both Plant.reset and ref.InitialConditions.
+    initial: dict[str, Any] = {
         "position_ned_m": (0.0, 0.0, -2.0),
         "velocity_ned_m_s": (0.5, -0.3, 0.1),
         "quaternion_wxyz": euler_to_quaternion(0.02, -0.03, 0.3),
@@ -356,7 +354,7 @@ def test_plant_agrees_with_independent_multibody_reference(case: str) -> None:
         t_eval,
         cog_offset_m=cog,
         wrench=wrench,
-        initial=ref.InitialConditions(**initial),  # type: ignore[arg-type]
+        initial=ref.InitialConditions(**initial),
     )
     assert reference.cable_length_error_m is not None
     assert np.abs(reference.cable_length_error_m).max() < 1e-8  # measured 1e-9
@@ -364,7 +362,7 @@ def test_plant_agrees_with_independent_multibody_reference(case: str) -> None:
     flights = {}
     for dt in (DT, DT / 2):
         plant = Plant(params, load, cog, dt_s=dt, ground_z_ned_m=None)
-        plant.reset(**initial)  # type: ignore[arg-type]
+        plant.reset(**initial)
         if dt == DT:
             # Same state, same energy: the plant's energy function matches the reference's.
             assert plant.mechanical_energy_j() == pytest.approx(reference.energy_j[0], rel=1e-12)
@@ -415,13 +413,13 @@ def test_plant_agrees_with_reference_through_rotors() -> None:
         t_eval,
         cog_offset_m=cog,
         rotor_commands=commands,
-        initial=ref.InitialConditions(**initial),  # type: ignore[arg-type]
+        initial=ref.InitialConditions(**initial),
     )
     assert reference.rotor_speeds_rad_s is not None
     flights = {}
     for dt in (DT, DT / 2):
         plant = Plant(params, load, cog, dt_s=dt, ground_z_ned_m=None)
-        plant.reset(**initial)  # type: ignore[arg-type]
+        plant.reset(**initial)
         flights[dt] = _subsample(fly_motors(plant, commands, duration), round(DT / dt))
     flight = flights[DT]
     assert np.linalg.norm(flight.position - flight.position[0], axis=1).max() > 3.0
@@ -480,9 +478,19 @@ def _cloud_as_fixed_load(cloud: list[tuple[float, tuple[float, float, float]]]) 
                 inertia[i, j] += m * ((r @ r) * (i == j) - r[i] * r[j])
     return FixedLoad(
         mass_kg=float(mass),
-        position_frd_m=tuple(centre),  # type: ignore[arg-type]
-        inertia_kg_m2=tuple(tuple(row) for row in inertia),  # type: ignore[arg-type]
+        position_frd_m=(float(centre[0]), float(centre[1]), float(centre[2])),
+        inertia_kg_m2=(
+            (float(inertia[0, 0]), float(inertia[0, 1]), float(inertia[0, 2])),
+            (float(inertia[1, 0]), float(inertia[1, 1]), float(inertia[1, 2])),
+            (float(inertia[2, 0]), float(inertia[2, 1]), float(inertia[2, 2])),
+        ),
     )
+
+
+def _constant(u: np.ndarray) -> Callable[[float], Sequence[float]]:
+    """An input signal that is ``u`` at every time (bound now, not at call)."""
+    values: list[float] = u.tolist()
+    return lambda t: values
 
 
 DERIVATIVE_CASES = {
@@ -498,7 +506,8 @@ DERIVATIVE_CASES = {
 def test_accelerations_match_reference_at_random_states(case: str, mode: str) -> None:
     """Instantaneous accelerations of plant and reference, at arbitrary states and inputs."""
     load_spec, cog, cloud = DERIVATIVE_CASES[case]
-    plant_load = _cloud_as_fixed_load(list(cloud)) if load_spec == "cloud" else load_spec
+    # The one string case is "cloud": a fixed load built from the point masses.
+    plant_load = _cloud_as_fixed_load(list(cloud)) if isinstance(load_spec, str) else load_spec
     ref_load = load_spec if isinstance(load_spec, SlungLoad) else None
     plant = Plant(hummingbird, plant_load, cog, ground_z_ned_m=None)
     model = ref.build_model(
@@ -513,32 +522,34 @@ def test_accelerations_match_reference_at_random_states(case: str, mode: str) ->
     for _ in range(5):
         q = rng.normal(size=4)
         rotors = rng.uniform(300.0, 700.0, size=4)
+        # The plant takes sequences of floats: hand it lists.
         plant.reset(
-            position_ned_m=rng.normal(size=3),
-            velocity_ned_m_s=rng.normal(size=3),
-            quaternion_wxyz=q / np.linalg.norm(q),
-            rates_frd_rad_s=rng.normal(size=3),
-            load_angles_rad=rng.uniform(-0.8, 0.8, size=2),
-            load_rates_rad_s=rng.normal(size=2),
-            rotor_speeds_rad_s=rotors,
+            position_ned_m=rng.normal(size=3).tolist(),
+            velocity_ned_m_s=rng.normal(size=3).tolist(),
+            quaternion_wxyz=(q / np.linalg.norm(q)).tolist(),
+            rates_frd_rad_s=rng.normal(size=3).tolist(),
+            load_angles_rad=rng.uniform(-0.8, 0.8, size=2).tolist(),
+            load_rates_rad_s=rng.normal(size=2).tolist(),
+            rotor_speeds_rad_s=rotors.tolist(),
         )
         if mode == "wrench":
             u = np.array([rng.uniform(3.0, 8.0), *rng.normal(scale=0.01, size=3)])
             input_mode = dyn.INPUT_WRENCH
             y = _reference_state_from_plant(model, plant, with_rotors=False)
-            dy = ref.derivative(0.0, y, model, lambda t, u=u: u, None)
+            dy = ref.derivative(0.0, y, model, _constant(u), None)
         else:
             u = rng.uniform(300.0, 700.0, size=4)
             input_mode = dyn.INPUT_MOTORS
             y = _reference_state_from_plant(model, plant, with_rotors=True)
-            dy = ref.derivative(0.0, y, model, None, lambda t, u=u: u)
+            dy = ref.derivative(0.0, y, model, None, _constant(u))
             assert (
                 rel_err(
-                    plant.derivative(input_mode, u)[dyn.ROTOR0 : dyn.ROTOR0 + 4], dy[ref.ROTORS]
+                    plant.derivative(input_mode, u.tolist())[dyn.ROTOR0 : dyn.ROTOR0 + 4],
+                    dy[ref.ROTORS],
                 )
                 < 1e-12
             )
-        dx = plant.derivative(input_mode, u)
+        dx = plant.derivative(input_mode, u.tolist())
         rot = ref.rotation_from_quaternion(y[ref.Q])
         # The plant integrates the NED velocity of the origin: d/dt (R nu1) = R (nu1' + w x nu1).
         accel_ned = rot @ (dy[ref.NU1] + np.cross(y[ref.NU2], y[ref.NU1]))
@@ -569,7 +580,7 @@ def test_rk4_matches_dop853_on_the_plant_derivative() -> None:
     wrench, initial = agreement_scenario(params, load, cog)
     segment_s, n_segments = 0.5, 20
     plant = Plant(params, load, cog, ground_z_ned_m=None)
-    plant.reset(**initial)  # type: ignore[arg-type]
+    plant.reset(**initial)
     x_ivp = plant.state_vector.copy()
     p = plant.param_vector
     steps_per_segment = round(segment_s / DT)
@@ -577,7 +588,7 @@ def test_rk4_matches_dop853_on_the_plant_derivative() -> None:
     for segment in range(n_segments):
         u = np.asarray(wrench(segment * segment_s + 0.25), dtype=float)
         for _ in range(steps_per_segment):
-            plant.step_wrench(u[0], u[1:])
+            plant.step_wrench(u[0], u[1:].tolist())
 
         def rhs(t: float, x: np.ndarray, u: np.ndarray = u) -> np.ndarray:
             out = np.empty(dyn.NX)
@@ -894,7 +905,7 @@ def test_steady_state_thrust_is_sum_of_k_eta_w_squared() -> None:
     for _ in range(300):  # 60 motor time constants
         plant.step_motors(speeds)
     np.testing.assert_allclose(plant.state.rotor_speeds_rad_s, speeds, rtol=1e-12)
-    dx = plant.derivative(dyn.INPUT_MOTORS, speeds)
+    dx = plant.derivative(dyn.INPUT_MOTORS, speeds.tolist())
     q = plant.state_vector[dyn.QW : dyn.QZ + 1]
     body_z_ned = ref.rotation_from_quaternion(q) @ E_Z
     # m (a - g) is the thrust force, along body -z (no damping in UNDAMPED).
@@ -942,8 +953,8 @@ def test_x_mixer_sign_conventions(faster: tuple[int, int], axis: int, sign: floa
     w_hover = plant.hover_rotor_speed_rad_s()
     speeds = np.full(4, w_hover)
     speeds[list(faster)] += 20.0
-    plant.reset(position_ned_m=(0.0, 0.0, -20.0), rotor_speeds_rad_s=speeds)
-    dx = plant.derivative(dyn.INPUT_MOTORS, speeds)
+    plant.reset(position_ned_m=(0.0, 0.0, -20.0), rotor_speeds_rad_s=speeds.tolist())
+    dx = plant.derivative(dyn.INPUT_MOTORS, speeds.tolist())
     assert sign * dx[axis] > 0.0
     # Magnitude from the rotor geometry: level, at rest, CoG at the origin: I w' = tau.
     kt = UNDAMPED.thrust_coefficient_n_s2

@@ -23,7 +23,9 @@ PAYLOAD = SharedPayload(mass_kg=0.2, cable_length_m=1.2)
 
 
 def held_fleet(
-    positions_ned_m: np.ndarray, payload_start: tuple[float, float, float], payload=PAYLOAD
+    positions_ned_m: np.ndarray,
+    payload_start: tuple[float, float, float],
+    payload: SharedPayload = PAYLOAD,
 ) -> PayloadFleet:
     """Vehicles bolted in place (test stand), so only the payload moves."""
     vehicles = []
@@ -153,7 +155,7 @@ def test_planning_plant_starts_from_a_settled_formation() -> None:
 
     plant = SharedPayloadPlant(vehicles=3)
     start = np.array([0.0, 0.0, -1.5])
-    fleet = plant.settled(start)
+    fleet = plant.settled(start.tolist())
     attach, _ = fleet.attachment_points()
     np.testing.assert_allclose(attach.mean(axis=0), start, atol=0.02)
     np.testing.assert_allclose(fleet.body.position_ned_m[:2], start[:2], atol=1e-3)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,7 +29,12 @@ from vehicle.interface import (
 GAINS = ConsensusGains(2.4, 1.2, 1.0)
 
 
-def neighbour(p, v, d=(0.0, 0.0, 0.0), w=1.0) -> NeighbourState:  # type: ignore[no-untyped-def]
+def neighbour(
+    p: Sequence[float] | np.ndarray,
+    v: Sequence[float] | np.ndarray,
+    d: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
+    w: float = 1.0,
+) -> NeighbourState:
     return NeighbourState(np.array(p, float), np.array(v, float), np.array(d, float), w)
 
 
@@ -150,8 +157,8 @@ def test_shift_trajectory_moves_sampled_and_polynomial_alike() -> None:
     assert moved.trajectory_id == "slot"
 
 
-def _plan(**overrides) -> ConsensusPlan:  # type: ignore[no-untyped-def]
-    values = dict(
+def _plan(**overrides: Any) -> ConsensusPlan:
+    values: dict[str, Any] = dict(
         consensus_id="c",
         vehicle_id=3,
         offset_ned_m=(0.0, 4.0, 0.0),
@@ -171,10 +178,16 @@ def _plan(**overrides) -> ConsensusPlan:  # type: ignore[no-untyped-def]
     return ConsensusPlan(**values)
 
 
-def _telemetry(vehicle_id: int, position, mode=VehicleMode.TRACKING, sample_unix_s=1000.0):  # type: ignore[no-untyped-def]
+def _telemetry(
+    vehicle_id: int,
+    position: Sequence[float],
+    mode: VehicleMode = VehicleMode.TRACKING,
+    sample_unix_s: float = 1000.0,
+) -> Telemetry:
     nan2 = (math.nan, math.nan)
+    north, east, down = position
     return Telemetry(
-        vehicle_id, 1, 0.0, sample_unix_s, tuple(position), (0.5, 0.0, 0.0), (1.0, 0, 0, 0),
+        vehicle_id, 1, 0.0, sample_unix_s, (north, east, down), (0.5, 0.0, 0.0), (1.0, 0, 0, 0),
         (0, 0, 0), nan2, nan2, (math.nan,) * 3, (math.nan,) * 3, True, mode, 0, False, True,
         math.nan, math.nan,
     )  # fmt: skip

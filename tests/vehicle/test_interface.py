@@ -7,7 +7,8 @@ import contextlib
 import json
 import math
 import struct
-from typing import Any
+from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -111,7 +112,7 @@ def reference_polynomial(with_yaw: bool = False) -> PolynomialTrajectory:
     if with_yaw:
         axes.append([0.0, 0.1, 0.0, 0.0])
         hold.append([0.4, 0.0, 0.0, 0.0])
-    return PolynomialTrajectory("ref_poly", [0.0, 4.0, 9.0], [axes, hold])
+    return PolynomialTrajectory("ref_poly", np.array([0.0, 4.0, 9.0]), np.array([axes, hold]))
 
 
 def command_of(kind: CommandKind) -> Command:
@@ -219,8 +220,9 @@ def test_telemetry_round_trip() -> None:
     assert payload[:2] == MAGIC and payload[2] == SCHEMA_VERSION
     assert message_type(payload) == MessageType.TELEMETRY
     assert Telemetry.decode(payload) == telemetry
-    assert Telemetry.decode(bytearray(payload)) == telemetry
-    assert Telemetry.decode(memoryview(payload)) == telemetry
+    # decode is annotated with bytes, but takes any buffer (Zenoh hands out other kinds).
+    assert Telemetry.decode(cast(bytes, bytearray(payload))) == telemetry
+    assert Telemetry.decode(cast(bytes, memoryview(payload))) == telemetry
 
 
 def test_telemetry_round_trip_keeps_nan_where_allowed() -> None:
@@ -309,14 +311,16 @@ def test_command_round_trip_every_kind(kind: CommandKind) -> None:
         reference_sampled(full=False),
         SampledTrajectory(
             "two",
-            [0.0, 0.5],
-            [[0.0, 0.0, -1.0], [0.1, 0.2, -1.1]],
-            velocity_ned_m_s=[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]],
+            np.array([0.0, 0.5]),
+            np.array([[0.0, 0.0, -1.0], [0.1, 0.2, -1.1]]),
+            velocity_ned_m_s=np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]),
         ),
         reference_polynomial(),
         reference_polynomial(with_yaw=True),
-        PolynomialTrajectory("constant", [0.0, 1.0], [[[1.0], [2.0], [-3.0]]]),
-        PolynomialTrajectory("deg15", [0.0, 0.5], np.linspace(-1, 1, 3 * 16).reshape(1, 3, 16)),
+        PolynomialTrajectory("constant", np.array([0.0, 1.0]), np.array([[[1.0], [2.0], [-3.0]]])),
+        PolynomialTrajectory(
+            "deg15", np.array([0.0, 0.5]), np.linspace(-1, 1, 3 * 16).reshape(1, 3, 16)
+        ),
     ],
     ids=lambda t: t.trajectory_id,
 )
@@ -370,18 +374,18 @@ def test_custom_prefix_and_fleet() -> None:
 @pytest.mark.parametrize(
     "value", ["", "a/b", "a*", "a b", "a$", "**", "x" * 65, "abc\n", "é", None, 3]
 )
-def test_keys_reject_bad_names(name: str, value: object) -> None:
+def test_keys_reject_bad_names(name: str, value: Any) -> None:  # Any: bad types too
     with pytest.raises(ValueError, match=name):
-        Keys(**{name: value})  # type: ignore[arg-type]
+        Keys(**{name: value})
 
 
 @pytest.mark.parametrize("vehicle_id", [0, 256, -1, 1000, True, 1.0, 2.5, None])
-def test_vehicle_id_range(vehicle_id: object) -> None:
+def test_vehicle_id_range(vehicle_id: Any) -> None:  # Any: bad types too
     keys = Keys()
     with pytest.raises(ValueError, match="vehicle_id"):
-        keys.vehicle(vehicle_id)  # type: ignore[arg-type]
+        keys.vehicle(vehicle_id)
     with pytest.raises(ValueError, match="vehicle_id"):
-        keys.telemetry(vehicle_id)  # type: ignore[arg-type]
+        keys.telemetry(vehicle_id)
 
 
 @pytest.mark.parametrize("vehicle_id", ["3", "", "**", "1/telemetry"])
@@ -511,7 +515,7 @@ def test_telemetry_rejects_vehicle_id_zero() -> None:
 
 
 def test_telemetry_rejects_unknown_mode() -> None:
-    payload = make_telemetry(mode=200).encode()  # type: ignore[arg-type]
+    payload = make_telemetry(mode=200).encode()
     reject("telemetry.mode", Telemetry.decode, payload)
 
 
@@ -876,10 +880,10 @@ def test_too_many_samples() -> None:
 
 def test_too_long_a_trajectory() -> None:
     with pytest.raises(MessageError) as info:
-        SampledTrajectory("long", [0.0, 901.0], np.zeros((2, 3)))
+        SampledTrajectory("long", np.array([0.0, 901.0]), np.zeros((2, 3)))
     assert info.value.field == "trajectory.t_s" and "900" in info.value.rule
     with pytest.raises(MessageError) as info:
-        PolynomialTrajectory("long", [0.0, 901.0], np.zeros((1, 3, 1)))
+        PolynomialTrajectory("long", np.array([0.0, 901.0]), np.zeros((1, 3, 1)))
     assert info.value.field == "trajectory.breaks_s"
 
 
@@ -889,14 +893,14 @@ def test_too_long_a_trajectory() -> None:
 @pytest.mark.parametrize("axes", [1, 2, 5])
 def test_polynomial_axis_count(axes: int) -> None:
     with pytest.raises(MessageError) as info:
-        PolynomialTrajectory("p", [0.0, 1.0], np.zeros((1, axes, 4)))
+        PolynomialTrajectory("p", np.array([0.0, 1.0]), np.zeros((1, axes, 4)))
     assert info.value.field == "trajectory.coefficients" and "axes" in info.value.rule
 
 
 @pytest.mark.parametrize("count", [0, MAX_POLYNOMIAL_DEGREE + 2, 40])
 def test_polynomial_degree(count: int) -> None:
     with pytest.raises(MessageError) as info:
-        PolynomialTrajectory("p", [0.0, 1.0], np.zeros((1, 3, count)))
+        PolynomialTrajectory("p", np.array([0.0, 1.0]), np.zeros((1, 3, count)))
     assert info.value.field == "trajectory.coefficients" and "degree" in info.value.rule
     body = {
         "kind": "polynomial",
@@ -939,7 +943,7 @@ def test_polynomial_non_finite_coefficient_names_the_index(bad: float) -> None:
     coefficients = np.zeros((2, 4, 3))
     coefficients[1, 3, 2] = bad
     with pytest.raises(MessageError) as info:
-        PolynomialTrajectory("p", [0.0, 1.0, 2.0], coefficients)
+        PolynomialTrajectory("p", np.array([0.0, 1.0, 2.0]), coefficients)
     assert info.value.field == "trajectory.coefficients[1,3,2]"
 
 
@@ -991,9 +995,9 @@ def test_hermite_reproduces_a_cubic_exactly() -> None:
 
 
 def test_linear_without_velocities() -> None:
-    t_s = [0.0, 1.0, 3.0]
+    t_s = np.array([0.0, 1.0, 3.0])
     points = np.array([[0.0, 0.0, -1.0], [1.0, 2.0, -1.0], [1.0, 0.0, -2.0]])
-    trajectory = SampledTrajectory("lin", t_s, points, yaw_rad=[0.0, 1.0, -1.0])
+    trajectory = SampledTrajectory("lin", t_s, points, yaw_rad=np.array([0.0, 1.0, -1.0]))
     cases = [
         (0.25, [0.25, 0.5, -1.0], [1.0, 2.0, 0.0], 0.25),
         (1.0, [1.0, 2.0, -1.0], [0.0, -1.0, -0.5], 1.0),
@@ -1011,9 +1015,9 @@ def test_linear_without_velocities() -> None:
 def test_sampled_acceleration_is_linear() -> None:
     trajectory = SampledTrajectory(
         "acc",
-        [0.0, 2.0],
-        [[0.0, 0.0, -1.0]] * 2,
-        acceleration_ned_m_s2=[[0.0, 1.0, 2.0], [4.0, -1.0, 2.0]],
+        np.array([0.0, 2.0]),
+        np.array([[0.0, 0.0, -1.0]] * 2),
+        acceleration_ned_m_s2=np.array([[0.0, 1.0, 2.0], [4.0, -1.0, 2.0]]),
     )
     assert_allclose(trajectory.sample(0.5).acceleration_ned_m_s2, [1.0, 0.5, 2.0], atol=1e-15)
 
@@ -1054,7 +1058,7 @@ def test_polynomial_endpoints_hold_at_rest() -> None:
 @pytest.mark.parametrize("count", [1, 2])
 def test_low_degree_polynomials(count: int) -> None:
     coefficients = np.arange(1.0, 1.0 + 3 * count).reshape(1, 3, count)
-    sample = PolynomialTrajectory("low", [0.0, 2.0], coefficients).sample(1.0)
+    sample = PolynomialTrajectory("low", np.array([0.0, 2.0]), coefficients).sample(1.0)
     assert_allclose(sample.position_ned_m, coefficients[0].sum(axis=1))
     assert_allclose(sample.velocity_ned_m_s, coefficients[0, :, 1] if count > 1 else np.zeros(3))
     assert_array_equal(sample.acceleration_ned_m_s2, np.zeros(3))
@@ -1202,7 +1206,9 @@ def sampled_trajectories(draw: st.DrawFn) -> SampledTrajectory:
     steps = draw(st.lists(st.floats(1e-3, 10.0), min_size=n - 1, max_size=n - 1))
     t_s = np.concatenate([[0.0], np.cumsum(steps)])
     values = st.floats(-1e6, 1e6)
-    arrays = st.lists(st.lists(values, min_size=3, max_size=3), min_size=n, max_size=n)
+    arrays = st.lists(st.lists(values, min_size=3, max_size=3), min_size=n, max_size=n).map(
+        np.array
+    )
     optional = st.none() | arrays
     return SampledTrajectory(
         draw(st.from_regex(r"[A-Za-z0-9_\-]{1,64}", fullmatch=True)),
@@ -1210,7 +1216,7 @@ def sampled_trajectories(draw: st.DrawFn) -> SampledTrajectory:
         draw(arrays),
         draw(optional),
         draw(optional),
-        draw(st.none() | st.lists(values, min_size=n, max_size=n)),
+        draw(st.none() | st.lists(values, min_size=n, max_size=n).map(np.array)),
     )
 
 
@@ -1272,7 +1278,7 @@ def test_mutated_commands_decode_or_raise_message_error(command: Command, data: 
                 assert np.all(np.isfinite(np.asarray(value, dtype=float)))
 
 
-def test_zenoh_settings_are_checked_before_a_session_opens(tmp_path) -> None:
+def test_zenoh_settings_are_checked_before_a_session_opens(tmp_path: Path) -> None:
     from vehicle.interface import zenoh_settings_problem
 
     good = tmp_path / "zenoh.json5"

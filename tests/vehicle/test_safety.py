@@ -85,7 +85,7 @@ def cubic_reference_polynomial() -> PolynomialTrajectory:
     """Hover 1.5 m up, a cubic 2 m north in 4 s, then hold for 5 s."""
     move = [[0.0, 0.0, 0.375, -0.0625], [0.0] * 4, [-1.5, 0.0, 0.0, 0.0]]
     hold = [[2.0, 0.0, 0.0, 0.0], [0.0] * 4, [-1.5, 0.0, 0.0, 0.0]]
-    return PolynomialTrajectory("reference", [0.0, 4.0, 9.0], [move, hold])
+    return PolynomialTrajectory("reference", np.array([0.0, 4.0, 9.0]), np.array([move, hold]))
 
 
 def cubic_reference_sampled(n: int, *, derivatives: bool = True) -> SampledTrajectory:
@@ -177,7 +177,8 @@ def test_outside_geofence_names_the_bound(position: tuple[float, ...], bound: st
 )
 def test_inside_geofence(position: tuple[float, ...]) -> None:
     assert LIMITS.outside_geofence(np.array(position)) is None
-    assert LIMITS.outside_geofence(position) is None  # type: ignore[arg-type]
+    as_tuple: Any = position  # typed as an array, but a plain tuple is checked the same
+    assert LIMITS.outside_geofence(as_tuple) is None
 
 
 @pytest.mark.parametrize("index", [0, 1, 2])
@@ -263,7 +264,9 @@ def test_reference_maneuver_breaks_tight_limits() -> None:
 def test_speed_limit_names_the_time() -> None:
     # At rest for 1 s, then 4 m/s north (linear, no velocities given).
     trajectory = SampledTrajectory(
-        "fast", [0.0, 1.0, 2.0], [[0.0, 0.0, -1.5], [0.0, 0.0, -1.5], [4.0, 0.0, -1.5]]
+        "fast",
+        np.array([0.0, 1.0, 2.0]),
+        np.array([[0.0, 0.0, -1.5], [0.0, 0.0, -1.5], [4.0, 0.0, -1.5]]),
     )
     error = rejection(trajectory)
     assert error.field == "trajectory 'fast' velocity at t=1.00 s"
@@ -273,9 +276,13 @@ def test_speed_limit_names_the_time() -> None:
 def test_explicit_acceleration_limit_names_the_time() -> None:
     # Standing still, with an explicit acceleration ramp to 8 m/s^2 at t = 2 s: linear
     # interpolation crosses 5 * 1.02 between 1.63 s (5.04) and 1.64 s (5.12).
-    acceleration = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 8.0, 0.0], [0.0, 0.0, 0.0]]
+    acceleration = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 8.0, 0.0], [0.0, 0.0, 0.0]])
     trajectory = SampledTrajectory(
-        "push", [0.0, 1.0, 2.0, 3.0], [[0.0, 0.0, -1.5]] * 4, np.zeros((4, 3)), acceleration
+        "push",
+        np.array([0.0, 1.0, 2.0, 3.0]),
+        np.array([[0.0, 0.0, -1.5]] * 4),
+        np.zeros((4, 3)),
+        acceleration,
     )
     error = rejection(trajectory)
     assert error.field == "trajectory 'push' acceleration at t=1.64 s"
@@ -285,7 +292,9 @@ def test_explicit_acceleration_limit_names_the_time() -> None:
 def test_implied_acceleration_from_a_velocity_jump() -> None:
     # 1 m/s is a legal speed, but reached in one step of the 100 Hz check: about 100 m/s^2.
     trajectory = SampledTrajectory(
-        "jump", [0.0, 1.0, 2.0], [[0.0, 0.0, -1.5], [0.0, 0.0, -1.5], [1.0, 0.0, -1.5]]
+        "jump",
+        np.array([0.0, 1.0, 2.0]),
+        np.array([[0.0, 0.0, -1.5], [0.0, 0.0, -1.5], [1.0, 0.0, -1.5]]),
     )
     error = rejection(trajectory)
     assert error.field == "trajectory 'jump' acceleration at t=1.00 s"
@@ -316,25 +325,25 @@ def test_implied_acceleration_when_acceleration_is_omitted(max_acceleration: flo
 def test_geofence_breach_names_the_bound_and_time() -> None:
     # A cubic 4 m north in 4 s from 18 m: exactly on north_max_m = 20 at t = 2 s, beyond after.
     axes = [[18.0, 0.0, 0.75, -0.125], [0.0] * 4, [-1.5, 0.0, 0.0, 0.0]]
-    error = rejection(PolynomialTrajectory("out", [0.0, 4.0], [axes]))
+    error = rejection(PolynomialTrajectory("out", np.array([0.0, 4.0]), np.array([axes])))
     assert error.field == "trajectory 'out' position at t=2.01 s"
     assert "north 20.01 m > north_max_m 20.0" in error.rule
     wider = Limits(north_max_m=22.5)
-    validate_trajectory(PolynomialTrajectory("in", [0.0, 4.0], [axes]), wider)
+    validate_trajectory(PolynomialTrajectory("in", np.array([0.0, 4.0]), np.array([axes])), wider)
 
 
 def test_geofence_breach_in_altitude() -> None:
     # A cubic 2 m descent in 4 s from 1.5 m: below min_altitude_m = 0.3 after t = 2.268 s.
     axes = [[0.0] * 4, [0.0] * 4, [-1.5, 0.0, 0.375, -0.0625]]
-    error = rejection(PolynomialTrajectory("down", [0.0, 4.0], [axes]))
+    error = rejection(PolynomialTrajectory("down", np.array([0.0, 4.0]), np.array([axes])))
     assert error.field == "trajectory 'down' position at t=2.27 s"
     assert "altitude 0.30 m < min_altitude_m 0.3" in error.rule
 
 
 def test_geofence_breach_at_a_sample_point_only() -> None:
     # The sample points are checked even when the 100 Hz grid would step over them.
-    t = [0.0, 0.005, 0.01]
-    position = [[0.0, 0.0, -1.5], [0.0, 0.0, -12.0], [0.0, 0.0, -1.5]]
+    t = np.array([0.0, 0.005, 0.01])
+    position = np.array([[0.0, 0.0, -1.5], [0.0, 0.0, -12.0], [0.0, 0.0, -1.5]])
     error = rejection(
         SampledTrajectory("spike", t, position),
         Limits(max_speed_m_s=5000.0, max_acceleration_m_s2=1e9),
@@ -344,7 +353,9 @@ def test_geofence_breach_at_a_sample_point_only() -> None:
 
 
 def test_start_outside_geofence() -> None:
-    error = rejection(SampledTrajectory("low", [0.0, 1.0], [[0.0, 0.0, -0.1]] * 2))
+    error = rejection(
+        SampledTrajectory("low", np.array([0.0, 1.0]), np.array([[0.0, 0.0, -0.1]] * 2))
+    )
     assert error.field == "trajectory 'low' position at t=0.00 s"
 
 
