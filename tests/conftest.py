@@ -9,6 +9,8 @@ picks free ports (``tests.helpers``) and may run beside any test.
 
 from __future__ import annotations
 
+import signal
+
 import pytest
 
 from tests.helpers import reserve_launcher_ports
@@ -18,6 +20,12 @@ PX4_GROUP = "px4"
 
 def pytest_configure(config: pytest.Config) -> None:
     reserve_launcher_ports()  # in each xdist worker (and in a run without xdist)
+    # A shell without job control starts a background pytest with SIGINT ignored, and every
+    # child it starts inherits that: a child that relies on Python's default SIGINT handling
+    # then ignores the tests' SIGINT and is only SIGKILLed 15 s later. A handled signal is
+    # reset to the default at exec, so the children get Python's usual KeyboardInterrupt.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
