@@ -25,7 +25,7 @@ from sim_link.autopilot import controller as ctl
 from sim_link.autopilot.vehicle_sim import BatchRollout, trajectory_setpoints
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, Load, QuadrotorParams, hummingbird
-from vehicle.interface import Limits, PolynomialTrajectory, Trajectory
+from vehicle.interface import Limits, PolynomialTrajectory, SampledTrajectory, Trajectory
 
 RESIDUAL_WINDOW_S = 5.0
 
@@ -87,12 +87,15 @@ def sample_trajectory(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(len(t), 3) position, velocity and acceleration of ``trajectory.sample`` at each time.
 
-    Polynomial trajectories are evaluated in bulk (the Nelder-Mead planner flies hundreds);
-    anything else goes through ``sample`` itself.
+    Both kinds are evaluated in bulk, as ``sample`` evaluates them one time at a time (the
+    Nelder-Mead planner flies hundreds; identification aligns a flight by sampling a trajectory
+    at every recorded time for each of a thousand time shifts).
     """
     t = np.asarray(t_s, float)
     if isinstance(trajectory, PolynomialTrajectory):
         return _sample_polynomial(trajectory, t)
+    if isinstance(trajectory, SampledTrajectory):
+        return _sample_sampled(trajectory, t)
     samples = [trajectory.sample(float(ti)) for ti in t]
     return (
         np.array([s.position_ned_m for s in samples]).reshape(-1, 3),
@@ -119,6 +122,51 @@ def _sample_polynomial(
     acceleration = np.einsum("kad,kd->ka", coefficients[:, :, 2:], d2)
     moving = ((t > 0.0) & (t < trajectory.duration_s))[:, None]
     return position, np.where(moving, velocity, 0.0), np.where(moving, acceleration, 0.0)
+
+
+def _sample_sampled(
+    trajectory: SampledTrajectory, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``SampledTrajectory.sample`` at every time of ``t``: cubic Hermite position (linear
+    without velocities), linear acceleration; at rest at the first and last point outside."""
+    knots = trajectory.t_s
+    points = trajectory.position_ned_m
+    inside = (t > 0.0) & (t < knots[-1])
+    k = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, len(knots) - 2)
+    h = (knots[k + 1] - knots[k])[:, None]
+    s = np.where(inside, (t - knots[k]), 0.0)[:, None] / h
+    p0, p1 = points[k], points[k + 1]
+    if trajectory.velocity_ned_m_s is not None:
+        v0, v1 = trajectory.velocity_ned_m_s[k], trajectory.velocity_ned_m_s[k + 1]
+        h00, h10, h01, h11 = (
+            2 * s**3 - 3 * s**2 + 1,
+            s**3 - 2 * s**2 + s,
+            -2 * s**3 + 3 * s**2,
+            s**3 - s**2,
+        )
+        position = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
+        d00, d10, d01, d11 = (
+            6 * s**2 - 6 * s,
+            3 * s**2 - 4 * s + 1,
+            -6 * s**2 + 6 * s,
+            3 * s**2 - 2 * s,
+        )
+        velocity = (d00 * p0 + d10 * h * v0 + d01 * p1 + d11 * h * v1) / h
+    else:
+        position = p0 + s * (p1 - p0)
+        velocity = (p1 - p0) / h
+    if trajectory.acceleration_ned_m_s2 is not None:
+        a0, a1 = trajectory.acceleration_ned_m_s2[k], trajectory.acceleration_ned_m_s2[k + 1]
+        acceleration = a0 + s * (a1 - a0)
+    else:
+        acceleration = np.zeros_like(position)
+    ends = np.where(t <= 0.0, 0, len(knots) - 1)
+    moving = inside[:, None]
+    return (
+        np.where(moving, position, points[ends]),
+        np.where(moving, velocity, 0.0),
+        np.where(moving, acceleration, 0.0),
+    )
 
 
 def limits_violation(trajectory: Trajectory, limits: Limits) -> str | None:

@@ -24,7 +24,7 @@ from groundstation.planning.shaping import ShaperKind, plan_shaped, shape, zv_sh
 from groundstation.planning.swing import LoadSwingModel, SwingFreeProblem, TrackingModel
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
 from tests.helpers import fully_sampled
-from vehicle.interface import PolynomialTrajectory
+from vehicle.interface import PolynomialTrajectory, SampledTrajectory
 
 G = 9.80665
 
@@ -345,6 +345,29 @@ def test_bulk_polynomial_sampling_matches_sample() -> None:
         assert_allclose(v[i], s.velocity_ned_m_s, atol=1e-12)
         assert_allclose(a[i], s.acceleration_ned_m_s2, atol=1e-12)
     assert isinstance(trajectory, PolynomialTrajectory)
+
+
+@pytest.mark.parametrize("derivatives", ["velocity+acceleration", "velocity", "none"])
+def test_bulk_sampled_sampling_matches_sample(derivatives: str) -> None:
+    rng = np.random.default_rng(3)
+    knots = np.concatenate([[0.0], np.cumsum(rng.uniform(0.05, 0.5, 12))])
+    n = len(knots)
+    trajectory = SampledTrajectory(
+        "s",
+        knots,
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 3)) if derivatives != "none" else None,
+        rng.normal(size=(n, 3)) if derivatives == "velocity+acceleration" else None,
+    )
+    # Before, at and after the ends, on the knots and between them.
+    t = np.concatenate([[-1.0, 0.0], knots[1:-1], rng.uniform(0.0, knots[-1], 40), knots[-1:]])
+    t = np.concatenate([t, [knots[-1] + 0.7]])
+    p, v, a = sample_trajectory(trajectory, t)
+    for i, ti in enumerate(t):
+        s = trajectory.sample(float(ti))
+        assert_allclose(p[i], s.position_ned_m, rtol=0, atol=1e-12)
+        assert_allclose(v[i], s.velocity_ned_m_s, rtol=0, atol=1e-12)
+        assert_allclose(a[i], s.acceleration_ned_m_s2, rtol=0, atol=1e-12)
 
 
 def test_problem_validation() -> None:
