@@ -12,12 +12,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import json
 import math
 import os
 import socket
+import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections.abc import AsyncIterator, Callable, Coroutine, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -575,3 +578,65 @@ class Mav:
 @pytest.fixture
 def mav() -> Mav:
     return Mav()
+
+
+# --- loadlift sitl runs ----------------------------------------------------------------------
+
+MARKER = f"LOADLIFT_TEST_RUN={uuid.uuid4().hex}".encode()
+
+
+def loadlift_processes() -> set[int]:
+    """PIDs of processes started by this pytest process: the launcher passes its environment,
+    with this process's marker, to every child (other test runs and xdist workers on the
+    machine do not count)."""
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if MARKER in environ:
+            found.add(int(entry.name))
+    return found
+
+
+def marked_env() -> dict[str, str]:
+    key, value = MARKER.decode().split("=", 1)
+    return dict(os.environ, **{key: value})
+
+
+def fly_sitl(logs: Path, *options: str) -> tuple[dict[str, Any], str]:
+    """``loadlift sitl --json --logs LOGS OPTIONS``: its summary (exit code 0) and stderr."""
+    result = subprocess.run(
+        [sys.executable, "-m", "groundstation", "sitl", "--json", "--logs", str(logs), *options],
+        cwd=REPO_ROOT,
+        env=marked_env(),
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
+
+
+@dataclass(frozen=True)
+class DefaultFlight:
+    summary: dict[str, Any]
+    stderr: str
+    recording: Path
+
+
+# Both its tests ask different things of one flight: in one xdist worker, it is flown once.
+DEFAULT_FLIGHT_GROUP = pytest.mark.xdist_group("default-mission-1x")
+
+
+@pytest.fixture(scope="session")
+def default_flight_1x(tmp_path_factory: pytest.TempPathFactory) -> DefaultFlight:
+    """The default mission flown once by ``loadlift sitl`` at 1x, recorded: the launcher's
+    end-to-end test and the autopilot-clock test's 1x reference."""
+    root = tmp_path_factory.mktemp("default-1x")
+    recording = root / "flight.rrd"
+    summary, stderr = fly_sitl(root / "logs", "--record", str(recording))
+    return DefaultFlight(summary, stderr, recording)

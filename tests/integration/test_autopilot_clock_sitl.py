@@ -13,54 +13,41 @@ of load motion on the 0.6 m cable, and 1/24 of what the wall-clocked run left).
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from tests.helpers import wait_until
-from tests.integration.test_launcher import loadlift_processes, marked_env
+from tests.integration.test_launcher import (
+    DEFAULT_FLIGHT_GROUP,
+    DefaultFlight,
+    fly_sitl,
+    loadlift_processes,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
 
 
-def fly(speed: float, logs: Path) -> dict[str, Any]:
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "groundstation",
-            "sitl",
-            "--json",
-            "--speed",
-            str(speed),
-            "--logs",
-            str(logs),
-        ],
-        cwd=ROOT,
-        env=marked_env(),
-        capture_output=True,
-        text=True,
-        timeout=280,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "loadlift sitl: note" not in result.stderr  # nothing of it is left on wall time
-    summary = json.loads(result.stdout.strip().splitlines()[-1])
+def checked(summary: dict[str, Any], stderr: str) -> dict[str, Any]:
+    """The one vehicle's summary of a run that flew entirely on the plant's clock."""
+    assert "loadlift sitl: note" not in stderr  # nothing of it is left on wall time
     assert summary["ok"] is True, summary
     (vehicle,) = summary["vehicles"]
     assert vehicle["failsafe_events"] == 0 and vehicle["rejected_inputs"] == 0, vehicle
     return dict(vehicle)
 
 
+@DEFAULT_FLIGHT_GROUP
 @pytest.mark.timeout(600)
-def test_half_speed_plant_flies_the_default_mission_as_at_full_speed(tmp_path: Path) -> None:
+def test_half_speed_plant_flies_the_default_mission_as_at_full_speed(
+    tmp_path: Path, default_flight_1x: DefaultFlight
+) -> None:
     before = loadlift_processes()
-    full = fly(1.0, tmp_path / "logs-1x")
-    half = fly(0.5, tmp_path / "logs-0.5x")
+    # The 1x run is the launcher test's flight (the same command; speed 1 is the default).
+    full = checked(default_flight_1x.summary, default_flight_1x.stderr)
+    half = checked(*fly_sitl(tmp_path / "logs-0.5x", "--speed", "0.5"))
     # The vehicle measured the plant's clock (TIMESYNC) and the ground station used it.
     assert full["autopilot_clock_rate"] == pytest.approx(1.0, abs=0.02), full
     assert half["autopilot_clock_rate"] == pytest.approx(0.5, abs=0.02), half

@@ -8,65 +8,31 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import pytest
 
 from tests.helpers import wait_until
+from tests.integration.conftest import (  # noqa: F401 (re-exported to the other flights)
+    DEFAULT_FLIGHT_GROUP,
+    DefaultFlight,
+    fly_sitl,
+    loadlift_processes,
+    marked_env,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
 
 
-MARKER = f"LOADLIFT_TEST_RUN={uuid.uuid4().hex}".encode()
-
-
-def loadlift_processes() -> set[int]:
-    """PIDs of processes started by this test module: the launcher passes its environment,
-    with this module's marker, to every child (other test runs on the machine do not count)."""
-    found = set()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            environ = (entry / "environ").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if MARKER in environ:
-            found.add(int(entry.name))
-    return found
-
-
-def marked_env() -> dict[str, str]:
-    key, value = MARKER.decode().split("=", 1)
-    return dict(os.environ, **{key: value})
-
-
+@DEFAULT_FLIGHT_GROUP
 @pytest.mark.timeout(300)
-def test_sitl_default_mission_json_summary_recording_and_no_orphans(tmp_path: Path) -> None:
+def test_sitl_default_mission_json_summary_recording_and_no_orphans(
+    default_flight_1x: DefaultFlight,
+) -> None:
     before: set[int] = set()
-    recording = tmp_path / "flight.rrd"
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "groundstation",
-            "sitl",
-            "--json",
-            "--record",
-            str(recording),
-            "--logs",
-            str(tmp_path / "logs"),
-        ],
-        cwd=ROOT,
-        env=marked_env(),
-        capture_output=True,
-        text=True,
-        timeout=280,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    recording = default_flight_1x.recording
+    summary = default_flight_1x.summary
     assert summary["ok"] is True and summary["mission"] == "default"
     (vehicle,) = summary["vehicles"]
     for key in (
