@@ -5,17 +5,30 @@ Tests that start real PX4 SITL (``tests/integration/test_px4_*.py``) use PX4's F
 ``px4`` here (or may mark itself ``@pytest.mark.xdist_group("px4")``): with pytest-xdist's
 ``--dist loadgroup`` a group runs in one worker, one test after another. Every other test
 picks free ports (``tests.helpers``) and may run beside any test.
+
+Tests marked ``alone`` hold a real-time flight to a tolerance that another worker's load on
+this 2-core machine can break (a vehicle process descheduled for tens of milliseconds holds
+its last setpoint, and the load swings): under xdist they go in the group ``alone`` and each
+runs while the other workers wait between their tests (a lock shared by the workers:
+``_SuiteLock``). Without xdist nothing runs beside them anyway.
 """
 
 from __future__ import annotations
 
+import fcntl
+import os
 import signal
+import tempfile
+from collections.abc import Generator
+from pathlib import Path
+from typing import IO
 
 import pytest
 
 from tests.helpers import reserve_launcher_ports
 
 PX4_GROUP = "px4"
+ALONE_GROUP = "alone"
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -32,3 +45,72 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.path.name.startswith("test_px4_"):
             item.add_marker(pytest.mark.xdist_group(PX4_GROUP))
+        elif item.get_closest_marker("alone") is not None:
+            # One group: the alone tests run back to back, so the others wait only once.
+            item.add_marker(pytest.mark.xdist_group(ALONE_GROUP))
+
+
+class _SuiteLock:
+    """A readers-writer lock across the xdist workers of one run (flock on two files): every
+    test holds it shared, an ``alone`` test exclusively. The gate, held by a waiting writer,
+    keeps new readers out, so the writer waits only for the tests already running."""
+
+    def __init__(self, controller_pid: int) -> None:
+        gate, main = _lock_paths(controller_pid)
+        self._gate: IO[bytes] = open(gate, "ab")  # noqa: SIM115 (held for the run)
+        self._main: IO[bytes] = open(main, "ab")  # noqa: SIM115
+        self.exclusive = False
+
+    def acquire(self, exclusive: bool) -> None:
+        if exclusive and self.exclusive:
+            return  # kept from the alone test before
+        if not exclusive and self.exclusive:
+            self.release()
+        fcntl.flock(self._gate, fcntl.LOCK_EX)
+        if exclusive:
+            fcntl.flock(self._main, fcntl.LOCK_EX)
+            self.exclusive = True
+        else:
+            fcntl.flock(self._main, fcntl.LOCK_SH)
+            fcntl.flock(self._gate, fcntl.LOCK_UN)
+
+    def release(self) -> None:
+        fcntl.flock(self._main, fcntl.LOCK_UN)
+        if self.exclusive:
+            fcntl.flock(self._gate, fcntl.LOCK_UN)
+            self.exclusive = False
+
+
+def _lock_paths(controller_pid: int) -> tuple[Path, Path]:
+    base = Path(tempfile.gettempdir()) / f"loadlift-pytest-{controller_pid}"
+    return base.with_suffix(".gate"), base.with_suffix(".main")
+
+
+# An xdist worker is a child of the run's controller: the controller's pid names the run.
+_worker = "PYTEST_XDIST_WORKER" in os.environ
+_lock = _SuiteLock(os.getppid()) if _worker else None
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if not _worker:  # the controller (or a run without xdist) removes the run's lock files
+        for path in _lock_paths(os.getpid()):
+            path.unlink(missing_ok=True)
+
+
+def _alone(item: pytest.Item | None) -> bool:
+    return item is not None and item.get_closest_marker("alone") is not None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(
+    item: pytest.Item, nextitem: pytest.Item | None
+) -> Generator[None, None, None]:
+    if _lock is None:  # not under xdist
+        yield
+        return
+    _lock.acquire(exclusive=_alone(item))
+    try:
+        yield
+    finally:
+        if not (_alone(item) and _alone(nextitem)):  # back-to-back alone tests keep it
+            _lock.release()

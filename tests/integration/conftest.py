@@ -628,8 +628,10 @@ class DefaultFlight:
     recording: Path
 
 
-# Both its tests ask different things of one flight: in one xdist worker, it is flown once.
-DEFAULT_FLIGHT_GROUP = pytest.mark.xdist_group("default-mission-1x")
+# Both its tests ask different things of one flight, and the autopilot-clock test holds a
+# 0.5x flight to it: alone (tests/conftest.py), whose xdist group also keeps both tests in one
+# worker, so the session fixture flies it once.
+ALONE_DEFAULT_FLIGHT = pytest.mark.alone
 
 
 @pytest.fixture(scope="session")

@@ -20,7 +20,7 @@ import pytest
 
 from tests.helpers import wait_until
 from tests.integration.test_launcher import (
-    DEFAULT_FLIGHT_GROUP,
+    ALONE_DEFAULT_FLIGHT,
     DefaultFlight,
     fly_sitl,
     loadlift_processes,
@@ -39,7 +39,7 @@ def checked(summary: dict[str, Any], stderr: str) -> dict[str, Any]:
     return dict(vehicle)
 
 
-@DEFAULT_FLIGHT_GROUP
+@ALONE_DEFAULT_FLIGHT
 @pytest.mark.timeout(600)
 def test_half_speed_plant_flies_the_default_mission_as_at_full_speed(
     tmp_path: Path, default_flight_1x: DefaultFlight

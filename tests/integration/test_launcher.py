@@ -14,7 +14,7 @@ import pytest
 
 from tests.helpers import wait_until
 from tests.integration.conftest import (  # noqa: F401 (re-exported to the other flights)
-    DEFAULT_FLIGHT_GROUP,
+    ALONE_DEFAULT_FLIGHT,
     DefaultFlight,
     fly_sitl,
     loadlift_processes,
@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
 
 
-@DEFAULT_FLIGHT_GROUP
+@ALONE_DEFAULT_FLIGHT
 @pytest.mark.timeout(300)
 def test_sitl_default_mission_json_summary_recording_and_no_orphans(
     default_flight_1x: DefaultFlight,

@@ -109,6 +109,9 @@ class DelayRelay:
                 sock.close()
 
 
+# The residual swing bound (0.15 deg) is a quiet machine's: beside another worker's flights
+# it read 0.42 deg.
+@pytest.mark.alone
 @pytest.mark.timeout(240)
 def test_a_mission_flies_over_a_delayed_zenoh_link_without_a_failsafe(
     sim_factory: Callable[..., SimLinkProcess], tmp_path: Path
