@@ -52,10 +52,10 @@ def px4_flying_the_plant(tmp_path: Path, *, speed: float = 1.0) -> Iterator[px4_
 
 
 def _climb_on_px4_clock(
-    instance: px4_sitl.Px4Instance, seconds: float
+    instance: px4_sitl.Px4Instance, lift_m: float, after_s: float
 ) -> list[tuple[float, float]]:
     """Arm, take off (PX4's own take-off, timed by PX4), and record (PX4 time s, altitude m)
-    from LOCAL_POSITION_NED for ``seconds`` of PX4 time."""
+    from LOCAL_POSITION_NED until ``after_s`` of PX4 time past the climb's first ``lift_m``."""
     link = mavutil.mavlink_connection(
         f"udpin:0.0.0.0:{px4_sitl.OFFBOARD_PORT_BASE + instance.instance}",
         source_system=245,
@@ -80,13 +80,16 @@ def _climb_on_px4_clock(
         nan = math.nan
         command(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, nan)
         samples: list[tuple[float, float]] = []
-        deadline = time.monotonic() + 20.0 * seconds
+        crossing = math.inf
+        deadline = time.monotonic() + 150.0
         while time.monotonic() < deadline:
             m = link.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
             if m is None:
                 continue
             samples.append((m.time_boot_ms / 1000.0, -m.z))
-            if samples[-1][0] - samples[0][0] >= seconds:
+            if crossing == math.inf and samples[-1][1] - samples[0][1] >= lift_m:
+                crossing = samples[-1][0]
+            if samples[-1][0] >= crossing + after_s:
                 return samples
         raise AssertionError(f"only {len(samples)} position samples")
     finally:
@@ -109,10 +112,12 @@ def test_lockstep_a_slowed_plant_slows_px4_but_does_not_change_the_flight(
     for speed in (1.0, 0.4):
         with px4_flying_the_plant(tmp_path / f"x{speed}", speed=speed) as instance:
             started = time.monotonic()
-            flights[speed] = _climb_on_px4_clock(instance, 10.0)
+            # Recorded until 3 s past the 0.2 m the comparison below counts from.
+            flights[speed] = _climb_on_px4_clock(instance, 0.2, 3.0)
             walls[speed] = time.monotonic() - started
-    # The slowed run really ran slower than wall time (10 s of PX4 time at most 0.4x)...
-    assert walls[0.4] >= 10.0 / 0.4 * 0.9, walls
+    # The slowed run really ran slower than wall time (its PX4 seconds at most 0.4x)...
+    px4_s = flights[0.4][-1][0] - flights[0.4][0][0]
+    assert px4_s >= 3.0 and walls[0.4] >= px4_s / 0.4 * 0.9, (px4_s, walls)
     # ...and PX4, clocked by the plant, flew the same climb on its own clock.
     for after_s in (0.5, 1.0, 2.0, 3.0):
         fast = _altitude_after(flights[1.0], 0.2, after_s)
