@@ -132,7 +132,11 @@ def test_inject_failure_motor_off_as_px4(sim: SimLinkProcess, gcs: MavClient, ma
     assert gcs.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1]).result == 0
     t = gcs.now()
     assert gcs.command_long(mavlink.MAV_CMD_NAV_TAKEOFF).result == 0
-    gcs.wait_mode(mav.AUTO_LOITER, 10.0, since=t)
+    # The plant boots in AUTO_LOITER: a heartbeat sent before it took the command says LOITER
+    # too, and the motor then failed just above the ground (seen once: no fall to 1 m/s). The
+    # take-off first, then the loiter it ends in, 3 m up.
+    climbing = gcs.wait_mode(mav.AUTO_TAKEOFF, 2.0, since=t)
+    gcs.wait_mode(mav.AUTO_LOITER, 10.0, since=climbing.t)
     t = gcs.now()
     ack = gcs.command_long(mavlink.MAV_CMD_INJECT_FAILURE, motor_off)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
