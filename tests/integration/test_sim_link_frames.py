@@ -14,7 +14,7 @@ import pytest
 
 from sim_link.mavlink_endpoint import Home
 from tests.helpers import wait_until
-from tests.integration.conftest import MavClient, SimLinkProcess
+from tests.integration.conftest import Mav, MavClient, SimLinkProcess
 
 pytestmark = pytest.mark.integration
 
@@ -49,7 +49,9 @@ def _local_target(mav: Any, system_id: int, north: float, east: float, down: flo
     )  # fmt: skip
 
 
-def _fly_offboard(client: MavClient, mav: Any, system_id: int, target: tuple[float, ...]):
+def _fly_offboard(
+    client: MavClient, mav: Mav, system_id: int, target: tuple[float, ...]
+) -> Any:  # a pymavlink LOCAL_POSITION_NED
     """Stream a LOCAL_NED position target, switch to offboard, arm; the vehicle's settled
     LOCAL_POSITION_NED near ``target``."""
     dialect = mav.dialect
@@ -88,7 +90,9 @@ def _load(client: MavClient, system_id: int) -> list[float]:
 
 @pytest.mark.timeout(60)
 def test_per_vehicle_frames_start_at_each_spawn_point(
-    sim_factory: Callable[..., SimLinkProcess], mav_client_factory: Callable[..., MavClient], mav
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    mav: Mav,
 ) -> None:
     sim = sim_factory(vehicles=2)
     assert "per-vehicle frames" in sim.stderr
@@ -121,7 +125,9 @@ def test_per_vehicle_frames_start_at_each_spawn_point(
 
 @pytest.mark.timeout(60)
 def test_gps_global_origin_is_streamed_on_both_links_and_answered(
-    sim_factory: Callable[..., SimLinkProcess], mav_client_factory: Callable[..., MavClient], mav
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    mav: Mav,
 ) -> None:
     sim = sim_factory(vehicles=2)
     offboard = _offboard(sim, mav_client_factory, 1)
@@ -151,7 +157,9 @@ def test_gps_global_origin_is_streamed_on_both_links_and_answered(
 
 @pytest.mark.timeout(90)
 def test_a_local_position_setpoint_flies_to_the_vehicles_own_frame(
-    sim_factory: Callable[..., SimLinkProcess], mav_client_factory: Callable[..., MavClient], mav
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    mav: Mav,
 ) -> None:
     sim = sim_factory(vehicles=2)
     link = _offboard(sim, mav_client_factory, 1)
@@ -186,7 +194,9 @@ def test_the_load_position_is_in_the_vehicles_local_frame(
 
 @pytest.mark.timeout(90)
 def test_shared_frames_are_one_arena_frame(
-    sim_factory: Callable[..., SimLinkProcess], mav_client_factory: Callable[..., MavClient], mav
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    mav: Mav,
 ) -> None:
     sim = sim_factory("--frames", "shared", vehicles=2)
     assert "shared frames" in sim.stderr
@@ -211,7 +221,9 @@ def test_shared_frames_are_one_arena_frame(
 
 @pytest.mark.timeout(60)
 def test_set_gps_global_origin_moves_the_local_frame_as_px4(
-    sim_factory: Callable[..., SimLinkProcess], mav_client_factory: Callable[..., MavClient], mav
+    sim_factory: Callable[..., SimLinkProcess],
+    mav_client_factory: Callable[..., MavClient],
+    mav: Mav,
 ) -> None:
     """PX4's EKF2 takes a new origin and shifts the local position; the vehicle stays put."""
     sim = sim_factory(vehicles=2)
