@@ -36,7 +36,9 @@ from vehicle.interface import (
     VehicleMode,
 )
 
-pytestmark = [pytest.mark.integration]
+# The followers hold when a neighbour's telemetry is 0.4 s old: another worker's flights on
+# the same two cores made it so (tests/conftest.py, alone).
+pytestmark = [pytest.mark.integration, pytest.mark.alone]
 
 LEADER = 200  # the virtual leader's telemetry key id
 OFFSETS = {1: np.array([0.0, 2.0, 0.0]), 2: np.array([0.0, 4.0, 0.0])}  # sim spawns 2 m apart

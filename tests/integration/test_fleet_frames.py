@@ -168,6 +168,7 @@ def test_a_shared_motion_capture_frame_keeps_the_arena_positions(
     assert math.hypot(*pair.position(1)[:2]) < 0.05
 
 
+@pytest.mark.alone  # four vehicles on their 0.5 s staleness limit, as test_consensus.py
 @pytest.mark.timeout(300)
 def test_the_consensus_mission_meets_its_targets_with_every_vehicle_in_its_own_frame(
     tmp_path: Path,

@@ -39,6 +39,9 @@ MAX_SYNC_ERROR_M = 1.0
 ORIGIN_TOLERANCE_M = 1.0
 
 
+# Four PX4 instances and four vehicle processes fill both cores: the consensus start (a few
+# seconds ahead) and the neighbours' 0.5 s staleness limit need them to themselves.
+@pytest.mark.alone
 @pytest.mark.timeout(420)
 def test_four_sih_vehicles_with_their_own_frames_fly_consensus_in_the_fleet_frame(
     tmp_path: Path,
