@@ -779,6 +779,18 @@ class SampledTrajectory:
         k = int(np.searchsorted(t, t_s, side="right")) - 1
         h = t[k + 1] - t[k]
         s = (t_s - t[k]) / h
+        position, velocity, acceleration = self.interpolate(k, s, h)
+        yaw = 0.0
+        if self.yaw_rad is not None:
+            yaw = float(self.yaw_rad[k] + s * (self.yaw_rad[k + 1] - self.yaw_rad[k]))
+        return TrajectorySample(position, velocity, acceleration, yaw)
+
+    def interpolate(
+        self, k: np.ndarray | int, s: np.ndarray | float, h: np.ndarray | float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration at fraction ``s`` of segment ``k`` (``h`` s
+        long): cubic Hermite position (linear without velocities), linear acceleration. Takes
+        one segment (scalars) or many (arrays of ``k``; ``s`` and ``h`` shaped ``(N, 1)``)."""
         p0, p1 = self.position_ned_m[k], self.position_ned_m[k + 1]
         if self.velocity_ned_m_s is not None:
             v0, v1 = self.velocity_ned_m_s[k], self.velocity_ned_m_s[k + 1]
@@ -803,11 +815,8 @@ class SampledTrajectory:
             a0, a1 = self.acceleration_ned_m_s2[k], self.acceleration_ned_m_s2[k + 1]
             acceleration = a0 + s * (a1 - a0)
         else:
-            acceleration = zero
-        yaw = 0.0
-        if self.yaw_rad is not None:
-            yaw = float(self.yaw_rad[k] + s * (self.yaw_rad[k + 1] - self.yaw_rad[k]))
-        return TrajectorySample(position, velocity, acceleration, yaw)
+            acceleration = np.zeros_like(position)
+        return position, velocity, acceleration
 
     def to_json(self) -> dict[str, Any]:
         body: dict[str, Any] = {

@@ -135,31 +135,7 @@ def _sample_sampled(
     k = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, len(knots) - 2)
     h = (knots[k + 1] - knots[k])[:, None]
     s = np.where(inside, (t - knots[k]), 0.0)[:, None] / h
-    p0, p1 = points[k], points[k + 1]
-    if trajectory.velocity_ned_m_s is not None:
-        v0, v1 = trajectory.velocity_ned_m_s[k], trajectory.velocity_ned_m_s[k + 1]
-        h00, h10, h01, h11 = (
-            2 * s**3 - 3 * s**2 + 1,
-            s**3 - 2 * s**2 + s,
-            -2 * s**3 + 3 * s**2,
-            s**3 - s**2,
-        )
-        position = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
-        d00, d10, d01, d11 = (
-            6 * s**2 - 6 * s,
-            3 * s**2 - 4 * s + 1,
-            -6 * s**2 + 6 * s,
-            3 * s**2 - 2 * s,
-        )
-        velocity = (d00 * p0 + d10 * h * v0 + d01 * p1 + d11 * h * v1) / h
-    else:
-        position = p0 + s * (p1 - p0)
-        velocity = (p1 - p0) / h
-    if trajectory.acceleration_ned_m_s2 is not None:
-        a0, a1 = trajectory.acceleration_ned_m_s2[k], trajectory.acceleration_ned_m_s2[k + 1]
-        acceleration = a0 + s * (a1 - a0)
-    else:
-        acceleration = np.zeros_like(position)
+    position, velocity, acceleration = trajectory.interpolate(k, s, h)
     ends = np.where(t <= 0.0, 0, len(knots) - 1)
     moving = inside[:, None]
     return (
