@@ -12,6 +12,7 @@ from typing import Any
 
 from groundstation.link import FleetLink
 from vehicle.interface import (
+    MIN_GPS_FIX_TYPE,
     AltitudeReference,
     Command,
     CommandKind,
@@ -33,7 +34,6 @@ MIN_GROUND_SEPARATION_M = 0.5
 MAX_SHARED_ORIGIN_SPREAD_M = 0.5
 # After SET_FRAME, a vehicle on the ground must report itself where the ground station put it.
 MAX_FRAME_CHECK_ERROR_M = 1.0
-MIN_GPS_FIX_TYPE = 3
 
 
 class FleetError(RuntimeError):

@@ -508,3 +508,21 @@ def fully_sampled(trajectory: Trajectory) -> FullySampled:
     assert trajectory.velocity_ned_m_s is not None, "no velocities"
     assert trajectory.acceleration_ned_m_s2 is not None, "no accelerations"
     return cast(FullySampled, trajectory)
+
+
+def px4_dir() -> Path:
+    """The PX4 SITL build the real-PX4 tests use: $LOADLIFT_PX4_DIR, else ../shared/px4-sitl."""
+    from groundstation import px4_sitl
+
+    return Path(os.environ.get(px4_sitl.PX4_DIR_ENV) or px4_sitl.default_px4_dir())
+
+
+def needs_px4() -> Any:
+    """Skip, saying where it looked, when no real PX4 SITL build is there."""
+    import pytest
+
+    where = px4_dir()
+    return pytest.mark.skipif(
+        not (where / "bin" / "px4").is_file(),
+        reason=f"no real PX4 SITL build at {where} (set LOADLIFT_PX4_DIR to one)",
+    )

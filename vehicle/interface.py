@@ -446,6 +446,7 @@ OWN_FRAME = "own"
 """``FrameStatus.mode`` of a vehicle told no fleet frame yet: its own local frame."""
 FRAME_STATUS_MODES = (OWN_FRAME, *(m.value for m in FrameMode))
 MAX_GPS_FIX_TYPE = 8  # MAVLink GPS_FIX_TYPE: 0 none, 1 no fix, 2 2D, 3 3D, ... 6 RTK fixed, 8 PPP
+MIN_GPS_FIX_TYPE = 3  # a gps fleet frame needs a 3D fix on every vehicle
 
 
 def geodetic_from_json(name: str, value: object) -> Geodetic:

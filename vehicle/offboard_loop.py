@@ -27,6 +27,7 @@ from vehicle.autopilot_clock import TrajectoryClock
 from vehicle.consensus import ConsensusFollower
 from vehicle.frames import FrameMode, FrameTransform, ned_from_geodetic
 from vehicle.interface import (
+    MIN_GPS_FIX_TYPE,
     OWN_FRAME,
     Command,
     CommandKind,
@@ -62,7 +63,6 @@ EXIT_GRACE_S = 3.0
 # SET_FRAME: the autopilot's global position and its local position placed through its GPS
 # origin must agree this well, or its origin does not describe its local frame.
 MAX_FRAME_MISMATCH_M = 1.0
-MIN_GPS_FIX_TYPE = 3  # a 3D fix
 AIRBORNE = (
     VehicleMode.TAKING_OFF,
     VehicleMode.HOVER,
@@ -155,7 +155,6 @@ class VehicleNode:
         self.offsets_state = ""
         self._offsets_counted: dict[str, int] = {}
         self.frame_mode = OWN_FRAME
-        self._frame_in_use = autopilot.frame
         self.counters = {
             "rejected_inputs": 0,
             "clamped_setpoints": 0,
@@ -696,8 +695,9 @@ class VehicleNode:
                 "set_frame needs the vehicle on the ground and disarmed (IDLE), it is "
                 f"{self.mode.name}"
             )
+        before = self.autopilot.frame
         if frame.mode == FrameMode.SHARED:
-            self._frame_changed(frame, self.autopilot.set_frame(None))
+            self._frame_changed(frame, before, self.autopilot.set_frame(None))
             return ""
         assert frame.origin is not None
         state = self.autopilot.state
@@ -738,15 +738,16 @@ class VehicleNode:
                 f"{limits.north_max_m:g} m, east {limits.east_min_m:g}..{limits.east_max_m:g} m): "
                 "check the fleet origin and this vehicle's GPS"
             )
-        self._frame_changed(frame, self.autopilot.set_frame(frame.origin, frame.altitude))
+        self._frame_changed(frame, before, self.autopilot.set_frame(frame.origin, frame.altitude))
         return ""
 
-    def _frame_changed(self, frame: FleetFrame, transform: FrameTransform) -> None:
-        if transform != self._frame_in_use:
+    def _frame_changed(
+        self, frame: FleetFrame, before: FrameTransform, after: FrameTransform
+    ) -> None:
+        if after != before:
             # Trajectories loaded before were planned in the frame before.
             self.trajectories.clear()
             self.reference = np.full(3, np.nan)
-            self._frame_in_use = transform
         self.frame_mode = frame.mode.value
 
     # --- messages ------------------------------------------------------------------------------

@@ -22,20 +22,14 @@ from pymavlink import mavutil
 
 from groundstation import px4_sitl
 from sim_link.physics.plant import quaternion_to_euler
-from tests.helpers import wait_until
+from tests.helpers import needs_px4, px4_dir, wait_until
 from tests.integration.test_launcher import loadlift_processes, marked_env
 from vehicle.autopilot import AutopilotLink
 
 ROOT = Path(__file__).resolve().parents[2]
-PX4_DIR = Path(os.environ.get(px4_sitl.PX4_DIR_ENV) or px4_sitl.default_px4_dir())
+PX4_DIR = px4_dir()
 
-pytestmark = [
-    pytest.mark.integration,
-    pytest.mark.skipif(
-        not (PX4_DIR / "bin" / "px4").is_file(),
-        reason=f"no real PX4 SITL build at {PX4_DIR} (set LOADLIFT_PX4_DIR to one)",
-    ),
-]
+pytestmark = [pytest.mark.integration, needs_px4()]
 
 
 def _marker() -> dict[str, str]:
