@@ -217,7 +217,10 @@ def run_sitl(config: SitlConfig) -> int:
     vehicles = len(mission.vehicles)
     logs = config.logs_dir or Path(tempfile.mkdtemp(prefix="loadlift-sitl-"))
     logs.mkdir(parents=True, exist_ok=True)
-    base = free_udp_block(3 * vehicles + 1)
+    # One block for every UDP port of the run: two blocks probed one after the other can
+    # overlap (each probe frees its ports), and sim_link then finds its fault port taken.
+    plant_ports = 3 * vehicles + 1
+    base = free_udp_block(plant_ports + (1 if specs else 0))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     secured = _secure_args(config, mission, logs, endpoint.replace("tcp/", "tls/"))
     children: list[Child] = []
@@ -227,7 +230,7 @@ def run_sitl(config: SitlConfig) -> int:
     observer_args: list[str] = []
     events_path = logs / "plant_events.jsonl"
     if specs:
-        fault_port = free_udp_block(1)
+        fault_port = base + plant_ports
         observer = f"tcp/127.0.0.1:{free_tcp_port()}"
         fault_args = ["--fault-port", str(fault_port)]
         observer_args = ["--zenoh-connect", observer]

@@ -10,7 +10,8 @@ Tests marked ``alone`` hold a real-time flight to a tolerance that another worke
 this 2-core machine can break (a vehicle process descheduled for tens of milliseconds holds
 its last setpoint, and the load swings): under xdist they go in the group ``alone`` and each
 runs while the other workers wait between their tests (a lock shared by the workers:
-``_SuiteLock``). Without xdist nothing runs beside them anyway.
+``_SuiteLock``). They are handed out first, so that block is the run's first minutes and no
+other worker holds a fixture's processes through it. Without xdist nothing runs beside them.
 """
 
 from __future__ import annotations
@@ -43,11 +44,26 @@ def pytest_configure(config: pytest.Config) -> None:
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
-        if item.path.name.startswith("test_px4_"):
-            item.add_marker(pytest.mark.xdist_group(PX4_GROUP))
-        elif item.get_closest_marker("alone") is not None:
-            # One group: the alone tests run back to back, so the others wait only once.
+        if item.get_closest_marker("alone") is not None:
+            # One group: the alone tests run back to back, so the others wait only once. An
+            # alone test that starts PX4 needs no px4 group: nothing runs beside it.
             item.add_marker(pytest.mark.xdist_group(ALONE_GROUP))
+        elif item.path.name.startswith("test_px4_"):
+            item.add_marker(pytest.mark.xdist_group(PX4_GROUP))
+
+    # xdist hands out work in this order. The alone block first, while no other worker holds
+    # a fixture's processes (a module's sim_link, its vehicles) that would share the cores
+    # with it; then the px4 group, the longest chain of tests that must run one after
+    # another; then the other multi-process flights (10-40 s each), and last the short tests,
+    # which fill the workers' ends evenly. Each keeps its order within.
+    def rank(item: pytest.Item) -> int:
+        if item.get_closest_marker("alone") is not None:
+            return 0
+        if item.path.name.startswith("test_px4_"):
+            return 1
+        return 2 if item.get_closest_marker("integration") is not None else 3
+
+    items.sort(key=rank)
 
 
 class _SuiteLock:

@@ -15,6 +15,7 @@ import itertools
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -36,6 +37,7 @@ if str(REPO_ROOT) not in sys.path:
     # The tests import sim_link's constants; it is not necessarily installed in this venv.
     sys.path.insert(0, str(REPO_ROOT))
 
+from groundstation.processes import PORT_RANGE_ENV, port_range  # noqa: E402
 from tests.helpers import SimLinkProcess  # noqa: E402
 
 # Our own MAVLink identity on the links (a GCS-like component that is neither MAVSDK's 245/190
@@ -609,36 +611,48 @@ def marked_env() -> dict[str, str]:
 
 def fly_sitl(logs: Path, *options: str) -> tuple[dict[str, Any], str]:
     """``loadlift sitl --json --logs LOGS OPTIONS``: its summary (exit code 0) and stderr."""
-    result = subprocess.run(
-        [sys.executable, "-m", "groundstation", "sitl", "--json", "--logs", str(logs), *options],
-        cwd=REPO_ROOT,
-        env=marked_env(),
-        capture_output=True,
-        text=True,
-        timeout=280,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
+    ((summary, stderr),) = fly_sitl_together([(logs, options)])
+    return summary, stderr
 
 
-@dataclass(frozen=True)
-class DefaultFlight:
-    summary: dict[str, Any]
-    stderr: str
-    recording: Path
-
-
-# Both its tests ask different things of one flight, and the autopilot-clock test holds a
-# 0.5x flight to it: alone (tests/conftest.py), whose xdist group also keeps both tests in one
-# worker, so the session fixture flies it once.
-ALONE_DEFAULT_FLIGHT = pytest.mark.alone
-
-
-@pytest.fixture(scope="session")
-def default_flight_1x(tmp_path_factory: pytest.TempPathFactory) -> DefaultFlight:
-    """The default mission flown once by ``loadlift sitl`` at 1x, recorded: the launcher's
-    end-to-end test and the autopilot-clock test's 1x reference."""
-    root = tmp_path_factory.mktemp("default-1x")
-    recording = root / "flight.rrd"
-    summary, stderr = fly_sitl(root / "logs", "--record", str(recording))
-    return DefaultFlight(summary, stderr, recording)
+def fly_sitl_together(
+    runs: Sequence[tuple[Path, Sequence[str]]],
+) -> list[tuple[dict[str, Any], str]]:
+    """``loadlift sitl --json --logs LOGS OPTIONS`` for each run, all at once (each launcher on
+    its own share of this process's launcher ports, so their port probes never meet): each
+    one's summary (exit code 0) and stderr, in order."""
+    low, high = port_range()
+    share = (high - low) // len(runs)
+    launchers = []
+    for index, (logs, options) in enumerate(runs):
+        env = marked_env()
+        env[PORT_RANGE_ENV] = f"{low + index * share}-{low + (index + 1) * share}"
+        launchers.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "groundstation", "sitl", "--json", "--logs", str(logs)]
+                + list(options),
+                cwd=REPO_ROOT,
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+        )
+    outputs = []
+    try:
+        for launcher in launchers:
+            outputs.append(launcher.communicate(timeout=280))
+    finally:
+        for launcher in launchers:  # a failed or timed-out run ends the others too
+            if launcher.poll() is None:
+                launcher.send_signal(signal.SIGINT)
+                try:
+                    launcher.communicate(timeout=30)
+                except subprocess.TimeoutExpired:
+                    launcher.kill()
+                    launcher.communicate()
+    results = []
+    for launcher, (out, err) in zip(launchers, outputs, strict=True):
+        assert launcher.returncode == 0, out + err
+        results.append((json.loads(out.strip().splitlines()[-1]), err))
+    return results

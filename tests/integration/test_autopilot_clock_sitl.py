@@ -19,12 +19,7 @@ from typing import Any
 import pytest
 
 from tests.helpers import wait_until
-from tests.integration.test_launcher import (
-    ALONE_DEFAULT_FLIGHT,
-    DefaultFlight,
-    fly_sitl,
-    loadlift_processes,
-)
+from tests.integration.test_launcher import fly_sitl_together, loadlift_processes
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
@@ -39,15 +34,19 @@ def checked(summary: dict[str, Any], stderr: str) -> dict[str, Any]:
     return dict(vehicle)
 
 
-@ALONE_DEFAULT_FLIGHT
+# Alone (tests/conftest.py): the two flights share the cores with each other only, so each
+# sees the same machine while the 1x run lasts.
+@pytest.mark.alone
 @pytest.mark.timeout(600)
-def test_half_speed_plant_flies_the_default_mission_as_at_full_speed(
-    tmp_path: Path, default_flight_1x: DefaultFlight
-) -> None:
+def test_half_speed_plant_flies_the_default_mission_as_at_full_speed(tmp_path: Path) -> None:
     before = loadlift_processes()
-    # The 1x run is the launcher test's flight (the same command; speed 1 is the default).
-    full = checked(default_flight_1x.summary, default_flight_1x.stderr)
-    half = checked(*fly_sitl(tmp_path / "logs-0.5x", "--speed", "0.5"))
+    # Both at once: the 1x flight ends about halfway through the 0.5x one.
+    full, half = (
+        checked(summary, stderr)
+        for summary, stderr in fly_sitl_together(
+            [(tmp_path / "logs-1x", ()), (tmp_path / "logs-0.5x", ("--speed", "0.5"))]
+        )
+    )
     # The vehicle measured the plant's clock (TIMESYNC) and the ground station used it.
     assert full["autopilot_clock_rate"] == pytest.approx(1.0, abs=0.02), full
     assert half["autopilot_clock_rate"] == pytest.approx(0.5, abs=0.02), half

@@ -115,10 +115,12 @@ def test_per_vehicle_frames_are_placed_in_the_fleet_frame_and_flown_there(
         reply = link.send(2, command, 10.0)
         assert reply.accepted, reply.reason
     assert wait_until(lambda: pair.mode(2) == VehicleMode.HOVER, 30.0), link.status(2)
-    hover = pair.position(2)
-    assert hover[1] == pytest.approx(SPACING_M, abs=0.1) and hover[2] == pytest.approx(
-        -1.5, abs=0.1
-    )
+    # HOVER starts when the autopilot calls the climb done (within 0.1 m, still closing), and
+    # the telemetry seen then may be older still: the hover point is where it comes to rest.
+    assert wait_until(
+        lambda: abs(pair.position(2)[1] - SPACING_M) < 0.1 and abs(pair.position(2)[2] + 1.5) < 0.1,
+        5.0,
+    ), pair.position(2)
     # Refused in the air: the positions would jump under the hold point.
     reply = link.send(2, Command(CommandKind.SET_FRAME, frame=FleetFrame(FrameMode.SHARED)), 10.0)
     assert not reply.accepted and "IDLE" in reply.reason

@@ -14,9 +14,8 @@ import pytest
 
 from tests.helpers import wait_until
 from tests.integration.conftest import (  # noqa: F401 (re-exported to the other flights)
-    ALONE_DEFAULT_FLIGHT,
-    DefaultFlight,
     fly_sitl,
+    fly_sitl_together,
     loadlift_processes,
     marked_env,
 )
@@ -25,14 +24,11 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
 
 
-@ALONE_DEFAULT_FLIGHT
 @pytest.mark.timeout(300)
-def test_sitl_default_mission_json_summary_recording_and_no_orphans(
-    default_flight_1x: DefaultFlight,
-) -> None:
+def test_sitl_default_mission_json_summary_recording_and_no_orphans(tmp_path: Path) -> None:
     before: set[int] = set()
-    recording = default_flight_1x.recording
-    summary = default_flight_1x.summary
+    recording = tmp_path / "flight.rrd"
+    summary, _stderr = fly_sitl(tmp_path / "logs", "--record", str(recording))
     assert summary["ok"] is True and summary["mission"] == "default"
     (vehicle,) = summary["vehicles"]
     for key in (
