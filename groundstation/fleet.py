@@ -206,14 +206,21 @@ class Fleet:
         unplaced = self._wait(placed, 5.0)
         if unplaced:
             raise FleetError(f"vehicle(s) {unplaced} accepted the fleet frame but do not report it")
-        for i in self.ids:
+
+        def error_m(i: int) -> float:
             # North and east: down depends on the altitude reference, and they are on the ground.
-            error = math.dist(self._position(i)[:2], predicted[i][:2])
-            if error > MAX_FRAME_CHECK_ERROR_M:
-                raise FleetError(
-                    f"vehicle {i} reports itself {error:.2f} m from where its frame puts it "
-                    f"(more than {MAX_FRAME_CHECK_ERROR_M} m): its frame conversion is wrong"
-                )
+            return math.dist(self._position(i)[:2], predicted[i][:2])
+
+        # A sample the vehicle took before it switched can still arrive after its status
+        # reports the switch (they travel on two keys): wait for one in the new frame. A vehicle
+        # whose conversion is wrong never agrees.
+        misplaced = self._wait(lambda i: error_m(i) <= MAX_FRAME_CHECK_ERROR_M, 2.0)
+        if misplaced:
+            i = misplaced[0]
+            raise FleetError(
+                f"vehicle {i} reports itself {error_m(i):.2f} m from where its frame puts it "
+                f"(more than {MAX_FRAME_CHECK_ERROR_M} m): its frame conversion is wrong"
+            )
         return summary
 
     def _frame_status(self, vehicle_id: int) -> FrameStatus:
