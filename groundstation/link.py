@@ -26,6 +26,7 @@ from vehicle.interface import (
     MessageError,
     Status,
     Telemetry,
+    describe_zenoh_open_error,
 )
 
 log = logging.getLogger(__name__)
@@ -86,7 +87,10 @@ class FleetLink:
         self._lock = threading.Lock()
         self._on_telemetry = on_telemetry
         self._keep_history = keep_history
-        self._session = zenoh.open((settings or GroundZenohSettings()).build())
+        try:
+            self._session = zenoh.open((settings or GroundZenohSettings()).build())
+        except zenoh.ZError as error:
+            raise RuntimeError(describe_zenoh_open_error(str(error), "--zenoh-listen")) from None
         self._stop = threading.Event()
         self._heartbeat_period_s = 1.0 / heartbeat_hz
         try:

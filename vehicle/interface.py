@@ -449,6 +449,25 @@ MAX_GPS_FIX_TYPE = 8  # MAVLink GPS_FIX_TYPE: 0 none, 1 no fix, 2 2D, 3 3D, ... 
 MIN_GPS_FIX_TYPE = 3  # a gps fleet frame needs a 3D fix on every vehicle
 
 
+# Zenoh's errors end with the library's own source locations (" at /.../tcp.rs:61."), which
+# say nothing to an operator.
+_ZENOH_SOURCE_LOCATION = re.compile(r" at /\S+?\.rs:\d+\.?")
+_ZENOH_LISTENER_IN_USE = re.compile(r"listener bound to (\S+?): \[.*Address already in use")
+
+
+def describe_zenoh_open_error(message: str, listen_option: str) -> str:
+    """One line for a Zenoh session that would not open: what is wrong and what to do.
+    ``listen_option`` names the option that sets the process's listen endpoint."""
+    in_use = _ZENOH_LISTENER_IN_USE.search(message)
+    if in_use is not None:
+        return (
+            f"cannot listen on {in_use.group(1)}: the address is in use (another loadlift "
+            f"process may be running there); stop it or choose another endpoint with "
+            f"{listen_option}"
+        )
+    return "Zenoh session did not open: " + _ZENOH_SOURCE_LOCATION.sub("", message).strip()
+
+
 def geodetic_from_json(name: str, value: object) -> Geodetic:
     """``[latitude_deg, longitude_deg, altitude_m]``."""
     if not isinstance(value, list) or len(value) != 3:
@@ -971,7 +990,7 @@ def _require(body: dict[str, Any], where: str, names: tuple[str, ...]) -> None:
             raise MessageError(f"{where}.{name}", "missing")
 
 
-# --- consensus (seed section 7.2) ------------------------------------------------------------
+# --- consensus (Palunko section 7.2) ------------------------------------------------------------
 
 MAX_CONSENSUS_NEIGHBOURS = 8
 MAX_FORMATION_OFFSET_M = 100.0

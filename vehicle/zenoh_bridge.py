@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from vehicle.interface import Heartbeat, Keys, MessageError
+from vehicle.interface import Heartbeat, Keys, MessageError, describe_zenoh_open_error
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,10 @@ class VehicleBridge:
         self.watch = GroundStationWatch()
         self._neighbours: list[zenoh.Subscriber[None]] = []
         self._offsets: zenoh.Subscriber[None] | None = None
-        self._session = zenoh.open(settings.build())
+        try:
+            self._session = zenoh.open(settings.build())
+        except zenoh.ZError as error:
+            raise RuntimeError(describe_zenoh_open_error(str(error), "--zenoh-listen")) from None
         try:
             self._telemetry = self._session.declare_publisher(
                 keys.telemetry(vehicle_id),
