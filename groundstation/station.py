@@ -124,6 +124,7 @@ def _open_sink(config: StationConfig, console: Console) -> Any:
         viewer=ViewerMode(config.viewer),
         vehicle_ids=[v.id for v in config.mission.vehicles],
         cable_length_m=config.mission.plant.cable_length_m,
+        consensus=config.mission.consensus is not None,
     )
     if getattr(sink, "url", None):
         console.print(f"Rerun web viewer: {sink.url}")

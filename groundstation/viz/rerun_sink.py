@@ -40,7 +40,7 @@ it stays current, and 1 s for the file, because each batch is a chunk per entity
 costs about 1 kB in the file and a manifest entry in memory until the footer is written.
 
 Viewers. ``SPAWN`` starts the native viewer (``rerun`` from the installed SDK) and streams to it
-over gRPC. ``SERVE`` hosts a gRPC server in this process (a ``GrpcServerSink`` on 127.0.0.1; it
+over gRPC. ``SERVE`` hosts a gRPC server in this process (a ``RelayServerSink`` on 127.0.0.1; it
 buffers for late viewers and stops with the sink) and the web viewer's files from a child ``rerun
 --serve-web`` process (the SDK's in-process web server cannot be stopped), and exposes ``url``.
 """
@@ -196,6 +196,7 @@ class RerunSink:
         viewer: ViewerMode,
         vehicle_ids: Sequence[int],
         cable_length_m: float | None = None,
+        consensus: bool = False,
         web_port: int | None = None,
         grpc_port: int | None = None,
         live_batch_period_s: float = LIVE_BATCH_PERIOD_S,
@@ -203,7 +204,8 @@ class RerunSink:
         """``grpc_port``: SPAWN, the viewer's port (default 9876; a viewer already running there
         is reused); SERVE, this process's gRPC server (default: a free port). ``web_port``:
         SERVE, the web viewer (default 9090 if free, else a free port). ``cable_length_m`` places
-        the load from its angles when a sample has angles but no load position."""
+        the load from its angles when a sample has angles but no load position. ``consensus``:
+        the mission has followers, so the viewer gets their sync-error panel."""
         viewer = ViewerMode(viewer)
         if cable_length_m is not None and not (
             math.isfinite(cable_length_m) and cable_length_m > 0.0
@@ -222,6 +224,7 @@ class RerunSink:
         self.url = None
         self.grpc_url = None
         self.recording_path = Path(recording_path) if recording_path is not None else None
+        self._consensus = consensus
         self.viewer = viewer
         self._cable_length_m = cable_length_m
         self._lock = threading.Lock()  # guards buffers and counters (held for microseconds)
@@ -245,7 +248,7 @@ class RerunSink:
                 recording_id=recording_id,
                 batcher_config=rr.ChunkBatcherConfig.LOW_LATENCY(),
             )
-            live_sink: rr.GrpcSink | rr.GrpcServerSink | None
+            live_sink: rr.GrpcSink | rr.RelayServerSink | None
             if viewer is ViewerMode.SPAWN:
                 live_sink = self._spawn_viewer(stream, grpc_port or DEFAULT_VIEWER_PORT)
             else:
@@ -259,7 +262,8 @@ class RerunSink:
 
         for channel in self._channels:
             channel.blueprint_ids = list(ids)
-            channel.stream.send_blueprint(_blueprint(ids), make_active=True, make_default=True)
+            blueprint = _blueprint(ids, self._consensus)
+            channel.stream.send_blueprint(blueprint, make_active=True, make_default=True)
             channel.stream.log(WORLD, rr.ViewCoordinates.FRD, static=True)
             for vehicle_id in ids:
                 vehicle = channel.vehicles[vehicle_id] = _Vehicle(vehicle_id)
@@ -590,8 +594,7 @@ class RerunSink:
         vehicle.flown_logged_ns = vehicle.flown_time_ns
         vehicle.flown_dirty = False
 
-    @staticmethod
-    def _log_vehicle_scene(channel: _Channel, vehicle: _Vehicle) -> None:
+    def _log_vehicle_scene(self, channel: _Channel, vehicle: _Vehicle) -> None:
         """Static parts of a vehicle: body, styles, frames, plot legends; and the blueprint when
         the vehicle was not declared up front."""
         vehicle_id = vehicle.vehicle_id
@@ -634,7 +637,8 @@ class RerunSink:
         vehicle.scene_logged = True
         if vehicle_id not in channel.blueprint_ids:
             channel.blueprint_ids = sorted([*channel.blueprint_ids, vehicle_id])
-            stream.send_blueprint(_blueprint(channel.blueprint_ids), make_active=True)
+            blueprint = _blueprint(channel.blueprint_ids, self._consensus)
+            stream.send_blueprint(blueprint, make_active=True)
 
     # --- viewers --------------------------------------------------------------------------
 
@@ -673,12 +677,12 @@ class RerunSink:
 
     def _serve(
         self, stream: rr.RecordingStream, grpc_port: int | None, web_port: int | None
-    ) -> rr.GrpcServerSink | None:
+    ) -> rr.RelayServerSink | None:
         """A gRPC server in this process (buffers for late viewers, stops with the stream) and
         the web viewer's files from a child ``rerun --serve-web``."""
         port = grpc_port or _free_port()
         try:
-            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port)
+            sink = rr.RelayServerSink(bind_ip="127.0.0.1", port=port)
             stream.set_sinks(sink)
         except Exception as error:
             self._warn_once("serve", f"cannot host the Rerun gRPC server: {error}")
@@ -793,8 +797,9 @@ def _shade(vehicle_id: int, toward_white: float) -> tuple[int, int, int]:
     return tuple(int(c + (255 - c) * toward_white) for c in (r, g, b))  # type: ignore[return-value]
 
 
-def _blueprint(vehicle_ids: Sequence[int]) -> rrb.Blueprint:
-    """3D world on the left; on the right the time series of every vehicle, last 30 s."""
+def _blueprint(vehicle_ids: Sequence[int], consensus: bool) -> rrb.Blueprint:
+    """3D world on the left; on the right the time series of every vehicle, last 30 s (the
+    consensus sync error only for a mission that has followers)."""
     window = rrb.VisibleTimeRange(
         TIMELINE,
         start=rrb.TimeRangeBoundary.cursor_relative(seconds=-PLOT_WINDOW_S),
@@ -819,7 +824,11 @@ def _blueprint(vehicle_ids: Sequence[int]) -> rrb.Blueprint:
                 series("Tracking error [m]", "tracking_error_m"),
                 rrb.Tabs(*per_axis, name="Setpoint vs state"),
                 series("Link latency [ms]", "latency_ms"),
-                series("Consensus: sync error to leader + offset [m]", "sync_error_m"),
+                *(
+                    [series("Consensus: sync error to leader + offset [m]", "sync_error_m")]
+                    if consensus
+                    else []
+                ),
             ),
             column_shares=[3, 2],
         ),

@@ -186,7 +186,9 @@ def test_with_hold_appends_a_rest_of_the_given_length() -> None:
 def test_sync_error_series_lands_in_the_recording(tmp_path: Path) -> None:
     path = tmp_path / "sync.rrd"
     times = 1.7e9 + np.arange(50) * 0.02
-    with RerunSink(recording_path=path, viewer=ViewerMode.NONE, vehicle_ids=[1, 2]) as sink:
+    with RerunSink(
+        recording_path=path, viewer=ViewerMode.NONE, vehicle_ids=[1, 2], consensus=True
+    ) as sink:
         sink.log_sync_error(2, times, np.linspace(0.1, 0.0, 50))
         with pytest.raises(ValueError, match="must be equal 1-D"):
             sink.log_sync_error(2, times, np.zeros(3))

@@ -178,6 +178,8 @@ def test_blueprint_declares_the_world_and_the_plots(
         assert views[name].kind == "TimeSeries"
         for vid in (1, 2):
             assert f"+ /plots/vehicle{vid}/{suffix}" in views[name].contents
+    # Panels only for what the mission has: this one has no followers.
+    assert not [name for name in views if name.startswith("Consensus")], sorted(views)
 
 
 def test_sample_time_timeline_spans_the_logged_times(
