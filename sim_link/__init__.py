@@ -18,6 +18,7 @@ def _use_source_keyed_numba_cache() -> None:
         return
     package = Path(__file__).resolve().parent
     digest = hashlib.sha256()
+    # The folders of sim_link.numba_cache.KERNEL_FOLDERS (not imported: it imports numba).
     for source in sorted([*package.glob("physics/*.py"), *package.glob("autopilot/*.py")]):
         digest.update(source.name.encode())
         digest.update(source.read_bytes())
@@ -27,12 +28,26 @@ def _use_source_keyed_numba_cache() -> None:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:
         return  # read-only home: numba falls back to its default locations
+    # sim_link's own locator first (sim_link/numba_cache.py: one cache for every checkout),
+    # then numba's usual ones for anything else. numba imports it when it first caches.
+    locators = ",".join(
+        [
+            "sim_link.numba_cache.PackageCacheLocator",
+            "UserProvidedCacheLocator",
+            "InTreeCacheLocator",
+            "UserWideCacheLocator",
+            "IPythonCacheLocator",
+            "ZipCacheLocator",
+        ]
+    )
     os.environ["NUMBA_CACHE_DIR"] = str(folder)
+    os.environ["NUMBA_CACHE_LOCATOR_CLASSES"] = locators
     try:
         import numba.core.config as numba_config
     except ImportError:
         return
     setattr(numba_config, "CACHE_DIR", str(folder))  # noqa: B010 (untyped module attribute)
+    setattr(numba_config, "CACHE_LOCATOR_CLASSES", locators)  # noqa: B010
 
 
 _use_source_keyed_numba_cache()
