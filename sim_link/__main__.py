@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--controller",
         choices=[k.value for k in ControllerKind],
         default=None,
-        help="flight-control law: cascade (PX4-like, the default), lead-lag (seed 3.1), fl "
+        help="flight-control law: cascade (PX4-like, the default), lead-lag (Palunko 3.1), fl "
         "(feedback linearization, 3.2) or adaptive-fl (adaptive CoG estimate, 4.2; streams "
         "DEBUG_VECT COG_EST)",
     )

@@ -74,7 +74,7 @@ LOAD_FIELDS = (
     "cable_length_m",
     "mass_kg",
 )
-"""DEBUG_FLOAT_ARRAY data[0:13] of the load message, in this order (NED, seed's load angles;
+"""DEBUG_FLOAT_ARRAY data[0:13] of the load message, in this order (NED, Palunko's load angles;
 north/east/down in the vehicle's local frame). time_usec: Unix time of the sample, as a
 motion-capture system stamps it."""
 _LOAD_NORTH = LOAD_FIELDS.index("north_m")

@@ -82,7 +82,7 @@ LOAD_FIELDS = (
     "cable_length_m",
     "mass_kg",
 )
-"""``data[0:13]`` of the load message, in this order (NED, the seed's load angles); its
+"""``data[0:13]`` of the load message, in this order (NED, Palunko's load angles); its
 ``time_usec`` is the Unix time of the sample. Must match ``sim_link.mavlink_endpoint``."""
 _LOAD_INDEX = {name: i for i, name in enumerate(LOAD_FIELDS)}
 
@@ -120,7 +120,7 @@ class LoadState:
     """The load, from the plant's (or a motion-capture system's) load message."""
 
     angles_rad: tuple[float, float]
-    """(phi_L, theta_L), rad: the seed's load angles in the suspension frame (section 2.3)."""
+    """(phi_L, theta_L), rad: Palunko's load angles in the suspension frame (section 2.3)."""
     rates_rad_s: tuple[float, float]
     """(dphi_L/dt, dtheta_L/dt), rad/s."""
     position_ned_m: Vector3

@@ -1,4 +1,4 @@
-"""The binary consensus term of a follower (seed section 7.2, eq. 7.4). Pure: no I/O, no clocks.
+"""The binary consensus term of a follower (Palunko section 7.2, eq. 7.4). Pure: no I/O, no clocks.
 
 Each follower i tracks the leader's trajectory shifted by its formation offset d_i with its own
 tracking law (chi_i, eq. 7.3: PX4's cascade, or the vehicle's attitude-mode outer loop) and
@@ -9,7 +9,7 @@ adds the cooperative acceleration
 
 with e_j = (eta_j - d_j) - (eta_i - d_i) the formation-corrected position difference to
 in-neighbour j (j = 0 the leader), de_j the velocity difference, and sgn taken per axis (NED).
-The seed's conditions s1 > s2 + a_max and s2 > a_max (a_max bounds the leader's acceleration)
+Palunko's conditions s1 > s2 + a_max and s2 > a_max (a_max bounds the leader's acceleration)
 make the tree synchronize in finite time with the ideal sgn.
 
 Boundary layer: sgn switches at every zero crossing, so with a 50 Hz loop, telemetry delay
@@ -22,7 +22,7 @@ leaves an error of about phi * w / s1 instead of zero (the sgn rejects any w < s
 PX4's cascade the layer's stiffness s1 / phi_p must also stay well below the load's pendulum
 frequency (4 rad/s for 0.6 m): with the shipped four-vehicle mission the ideal sgn threw the
 followers' loads to 64-83 deg, phi = 0.1 m gave 10 deg, phi = 0.5-1.0 m about the leader's
-residual swing (README, consensus section).
+residual swing (docs/consensus.md).
 """
 
 from __future__ import annotations

@@ -849,7 +849,7 @@ class VehicleNode:
             "lookahead_ms": round(1000.0 * self.lookahead_s()),
         }
 
-    # --- consensus (a follower of seed section 7.2; the law is vehicle/consensus.py) ---------
+    # --- consensus (a follower of Palunko section 7.2; the law is vehicle/consensus.py) ---------
 
     async def _start_consensus(self, plan: ConsensusPlan) -> str:
         """Accept a consensus plan: subscribe to the neighbours, wait for their telemetry,

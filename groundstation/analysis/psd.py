@@ -1,9 +1,9 @@
-"""Total power of the load-angle signals, as the seed's table 5.1 (section 5.2.2).
+"""Total power of the load-angle signals, as Palunko's table 5.1 (section 5.2.2).
 
 The power spectral density of each load angle comes from Welch's method
 (``scipy.signal.welch``, mean removed per segment); its integral over frequency is the signal's
-total power ``P_tot``. Angles are converted to degrees first, as in the seed's table (so
-``P_tot`` is in deg^2; the seed labels it [W]).
+total power ``P_tot``. Angles are converted to degrees first, as in Palunko's table (so
+``P_tot`` is in deg^2; Palunko labels it [W]).
 
 Input format (a load-angle log), either
 
@@ -17,7 +17,7 @@ Input format (a load-angle log), either
   every 20 ms with jitter, so it is interpolated onto an even grid at its median step.
 
 Samples must be evenly spaced (the rate is taken from the median step). ``write_log`` writes the
-CSV form. Cut the part of the flight to analyze with ``start_s`` / ``end_s`` (the seed keeps the
+CSV form. Cut the part of the flight to analyze with ``start_s`` / ``end_s`` (Palunko keeps the
 swing-free part).
 """
 

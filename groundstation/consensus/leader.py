@@ -1,6 +1,6 @@
 """A virtual leader: the ground station flies the leader's trajectory as a kinematic point and
 publishes its state on a vehicle telemetry key at 50 Hz, so followers cannot tell it from a
-vehicle (seed section 7.2: "the leader ... can be either a physical or a virtual system")."""
+vehicle (Palunko section 7.2: "the leader ... can be either a physical or a virtual system")."""
 
 from __future__ import annotations
 

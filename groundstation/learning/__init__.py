@@ -1,1 +1,1 @@
-"""Learners: online LSPI (seed section 6.2) and the load-tracking agents (chapter 6)."""
+"""Learners: online LSPI (Palunko section 6.2) and the load-tracking agents (chapter 6)."""

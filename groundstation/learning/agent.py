@@ -1,8 +1,8 @@
-"""The load-tracking agent of seed section 6.2 (figure 6.3): one online LSPI learner per
+"""The load-tracking agent of Palunko section 6.2 (figure 6.3): one online LSPI learner per
 horizontal axis, each adding its action to the hovering vehicle's reference, so that the
 suspended load, not the vehicle, follows a reference.
 
-Per axis a (north, east) and step k (``step_s``, 20 Hz by default; the seed learned at 50 Hz):
+Per axis a (north, east) and step k (``step_s``, 20 Hz by default; Palunko learned at 50 Hz):
 
 - action u [m/s^2], in [-max_acceleration, max_acceleration]: the rate of change of the
   velocity added to the hover reference, ``v_sp = v_sp (1 - dt / velocity_leak) + u dt``,
@@ -24,11 +24,11 @@ Per axis a (north, east) and step k (``step_s``, 20 Hz by default; the seed lear
   lag, so what the last action set in motion is a state the next step depends on; without it
   (``action_in_state=False``) the transitions after an exploratory action look random, LSTD-Q
   fits a wrong Q-function, and more exploration made the learnt policy worse, not better
-  (README, "What limits the accuracy").
+  (docs/learning.md, "What limits the accuracy").
 - reward (6.6): ``r = -c1 |u| - c2 e_L^2 - c3 theta_L^2`` with theta_L = asin(w / l), the
   swing angle on that axis in the world frame, all after the step.
 
-The first policy h_0 is not the seed's zero Q-function but ``initial_theta``: steer the
+The first policy h_0 is not Palunko's zero Q-function but ``initial_theta``: steer the
 velocity setpoint towards the load's error, nothing more (see there for why).
 
 The agent talks to a ``TrackingEnvironment``: ``PlantEnvironment`` is the in-process sim_link
@@ -62,8 +62,8 @@ HOVER_NED_M = (0.0, 0.0, -1.5)
 class AgentConfig:
     """The learners' hyperparameters and the reward (6.6). Defaults are the CLI's."""
 
-    # 20 Hz: at the seed's 50 Hz one step's action shapes Q less and no seed learnt the line
-    # within 800 steps (README, "Load trajectory tracking").
+    # 20 Hz: at Palunko's 50 Hz one step's action shapes Q less and no seed learnt the line
+    # within 800 steps (docs/learning.md).
     step_s: float = 0.05
     max_acceleration_m_s2: float = 2.0  # action bounds, +-
     max_speed_m_s: float = 1.5  # the velocity setpoint is clipped to +- this

@@ -1,5 +1,5 @@
 """``loadlift learn lspi|nelder-mead``: the command-line edge of the load-tracking learners
-(seed chapter 6). Both learn in-process against the full sim_link plant (quadrotor, 0.1 kg load
+(Palunko chapter 6). Both learn in-process against the full sim_link plant (quadrotor, 0.1 kg load
 on 0.6 m, PX4-like cascade) from hover 1.5 m up; the load's reference is centred under the
 hover point. The last stdout line is one JSON object with ``--json``.
 """
@@ -21,7 +21,7 @@ DEFAULT_STEPS = {"line": 800, "lissajous": 10_000}
 def add_learn_parser(subparsers: Any) -> None:
     """Register ``learn lspi`` and ``learn nelder-mead`` on an ``argparse`` subparsers object."""
     learn = subparsers.add_parser(
-        "learn", help="learn load trajectory tracking (seed chapter 6: LSPI, Nelder-Mead)"
+        "learn", help="learn load trajectory tracking (Palunko chapter 6: LSPI, Nelder-Mead)"
     )
     kinds = learn.add_subparsers(dest="learn_kind", required=True, metavar="METHOD")
 
@@ -89,7 +89,7 @@ def add_learn_parser(subparsers: Any) -> None:
         "--step-s",
         type=float,
         default=None,
-        help="learner step (AgentConfig: 0.05 s; the seed's 50 Hz is 0.02)",
+        help="learner step (AgentConfig: 0.05 s; Palunko's 50 Hz is 0.02)",
     )
     lspi.add_argument("--plot", type=Path, default=None, metavar="PATH.png")
     lspi.add_argument(
@@ -164,7 +164,7 @@ def _progress(description: str, total: int, enabled: bool) -> Any:
     )
 
 
-ONLINE_STEP_S = 0.02  # the vehicle's offboard rate, 50 Hz (the seed learned at 50 Hz)
+ONLINE_STEP_S = 0.02  # the vehicle's offboard rate, 50 Hz (Palunko learned at 50 Hz)
 
 
 def run_learn_lspi(args: argparse.Namespace) -> int:
@@ -557,7 +557,7 @@ def plot_nelder_mead(path: Path, result: Any) -> None:
     bottom.set_xlabel("time [s]")
     bottom.legend()
     bottom.grid(alpha=0.3)
-    figure.suptitle("Nelder-Mead load tracking (seed 6.1)")
+    figure.suptitle("Nelder-Mead load tracking (Palunko 6.1)")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)

@@ -1,4 +1,4 @@
-"""Learned trajectories as files that a mission can fly (the seed's experiment, figure 6.8:
+"""Learned trajectories as files that a mission can fly (Palunko's experiment, figure 6.8:
 learn in simulation, fly the vehicle trajectory the learner produced on the real vehicle, and
 compare the flown path with the one the simulation predicted).
 

@@ -1,4 +1,4 @@
-"""Online least-squares policy iteration with epsilon-greedy exploration (seed section 6.2,
+"""Online least-squares policy iteration with epsilon-greedy exploration (Palunko section 6.2,
 Algorithm 1), for any environment with a vector state and one scalar action.
 
 The Q-function is linear in its parameters, ``Q(x, u) = phi(x, u)^T theta``, with
@@ -25,13 +25,13 @@ from ``Gamma_0 = beta_Gamma I``, ``Lambda_0 = 0``, ``z_0 = beta_Gamma theta_0`` 
 so ``z_0 = 0``, unless ``initial_theta`` gives a first Q-function and with it h_0). Every
 ``k_theta`` steps it solves the projected Bellman equation ``Gamma theta = gamma Lambda theta +
 z`` (LSTD-Q) and the policy ``h`` becomes greedy in the new ``theta`` (``k_theta = 1`` is fully
-optimistic). The seed prints line 15 of Algorithm 1 without ``gamma``; with it the fixed point
-is the discounted Q-function the seed defines, as in Busoniu et al.'s online LSPI, which the
-seed follows.
+optimistic). Palunko prints line 15 of Algorithm 1 without ``gamma``; with it the fixed point
+is the discounted Q-function Palunko defines, as in Busoniu et al.'s online LSPI, which
+Palunko follows.
 
 Every sample stays in the accumulators scored with the policy of its time, so the learnt Q is
 biased by the first, poor policies (the closed-form test shows it). ``forgetting`` < 1 (default
-1, the seed's algorithm) multiplies the accumulators by that factor before each update, so old
+1, Palunko's algorithm) multiplies the accumulators by that factor before each update, so old
 samples fade; with it the learner reaches the exact optimum of a linear-quadratic problem.
 
 The learner is pure: no plant, no clock; its random numbers come from its own generator
@@ -152,7 +152,7 @@ class LSPI:
         self._statistics[:, :n] = self.beta * np.eye(n)
         self._right = np.zeros(2 * n)  # [phi(x, u), phi(x_next, h(x_next))]
         # z_0 = beta_Gamma theta_0 makes h_0 greedy in theta_0 and the solve a ridge towards it
-        # (z_0 = 0 for the seed's theta_0 = 0), so the first, data-starved improvements stay
+        # (z_0 = 0 for Palunko's theta_0 = 0), so the first, data-starved improvements stay
         # near h_0 instead of jumping to whatever a handful of samples suggests.
         self.z = self.beta * self.theta
         self.metadata: dict[str, Any] = {}  # what load() read besides the learner

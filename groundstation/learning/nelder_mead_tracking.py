@@ -1,7 +1,7 @@
-"""Load trajectory tracking with unconstrained Nelder-Mead (seed section 6.1, figure 6.1).
+"""Load trajectory tracking with unconstrained Nelder-Mead (Palunko section 6.1, figure 6.1).
 
 The vehicle's trajectory along the reference's line is a 10th-order polynomial,
-``f(t) = sum_k f_k t^k / k!`` (the seed's Taylor form), flown with its velocity and
+``f(t) = sum_k f_k t^k / k!`` (Palunko's Taylor form), flown with its velocity and
 acceleration as feed-forward; SciPy's Nelder-Mead, without constraints, picks the coefficients
 that minimize the time-weighted load tracking error (6.1)
 
@@ -13,7 +13,7 @@ full sim_link plant with the PX4-like cascade). Nothing here knows the plant's e
 The search runs on Chebyshev coefficients of f in s = 2 t / T - 1 (the same polynomial; the
 monomial coefficients of a degree-10 polynomial on [0, 8 s] span twelve orders of magnitude,
 so a simplex over them barely moves), started from the least-squares fit of the load's own
-reference; the result is reported in the seed's f_k.
+reference; the result is reported in Palunko's f_k.
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ class LineTrackingProblem:
         return np.where(np.isfinite(value), value, 1e6)
 
     def taylor_coefficients(self, chebyshev_coefficients: np.ndarray) -> np.ndarray:
-        """The seed's f_k of f(t) = sum f_k t^k / k!."""
+        """Palunko's f_k of f(t) = sum f_k t^k / k!."""
         monomial = self.along_line(chebyshev_coefficients).convert(
             kind=Polynomial, domain=[0.0, self.period_s]
         )

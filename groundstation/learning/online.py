@@ -1,7 +1,7 @@
 """Online load-tracking learning through the running stack (``loadlift learn lspi --online``):
 the same agent and Algorithm 1 as in-process, but the plant is ``python -m sim_link`` and the
 vehicle ``python -m vehicle``, each its own OS process (started as ``loadlift sitl`` starts
-them), and the learner acts at the vehicle's real rate (50 Hz, the seed's) on live telemetry.
+them), and the learner acts at the vehicle's real rate (50 Hz, Palunko's) on live telemetry.
 
 Per step the ground station integrates the agent's velocity setpoint into a position offset
 and streams (offset, velocity, acceleration) to the hovering vehicle on its offset key

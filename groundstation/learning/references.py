@@ -1,4 +1,4 @@
-"""Load references for the tracking learners (seed chapter 6): where the suspended load should
+"""Load references for the tracking learners (Palunko chapter 6): where the suspended load should
 be at time t, NED, with its velocity and acceleration.
 
 - ``line``: back and forth along a straight line in the horizontal plane (figure 6.4), smooth

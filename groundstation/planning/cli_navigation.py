@@ -1,5 +1,5 @@
 """``loadlift plan mission FILE``: the mid-level planner's four cases on a mission with
-obstacles, each planned and flown on the full in-process plant (seed section 7.1).
+obstacles, each planned and flown on the full in-process plant (Palunko section 7.1).
 
 Prints per case ``total_time_s`` (start to the last waypoint), ``vehicle_collisions`` and
 ``load_collisions`` (contact episodes of the flown vehicle and load, as spheres, with the
@@ -25,7 +25,7 @@ def add_plan_mission_parser(plan_kinds: Any) -> None:
         "mission",
         help="mid-level planner: plan a mission through its obstacles, compare the four cases",
         description=(
-            "Plan FILE's path (a mission with [[obstacles]]) for the four cases of the seed's "
+            "Plan FILE's path (a mission with [[obstacles]]) for the four cases of Palunko's "
             "section 7.1 - swing-free (load at rest at every waypoint), fastest (vehicle "
             "limits, obstacles ignored), planner-current (allowed load angle from the "
             "segment's own clearance), planner-next (allowed angle also from the next "

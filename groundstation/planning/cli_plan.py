@@ -1,11 +1,11 @@
 """``loadlift plan swing-free`` and ``loadlift analyze psd``: the command-line edge of the
-swing-free planners (seed chapter 5) and of the load-swing spectral analysis (table 5.1).
+swing-free planners (Palunko chapter 5) and of the load-swing spectral analysis (table 5.1).
 
 ``plan swing-free`` plans the reference maneuver (hover 1.5 m up, ``--distance-m`` north in
 ``--duration-s``) with one method, flies it and the cubic on the full in-process plant, and
 reports the residual swing of both. ``--cable-length-error 0.2`` plans with a cable 20% longer
 than the plant's (the model-free Nelder-Mead planner learns on the plant itself and ignores it).
-``--payload shared`` flies a ring of vehicles carrying one payload instead (seed section 7.2),
+``--payload shared`` flies a ring of vehicles carrying one payload instead (Palunko section 7.2),
 where the swing is the payload's about the formation. The last stdout line is one JSON object
 with ``--json``.
 """
@@ -28,7 +28,7 @@ METHODS = ("cubic", "zv", "zvd", "dp", "nelder-mead")
 
 def add_plan_parser(subparsers: Any) -> None:
     """Register ``plan swing-free`` on an ``argparse`` subparsers object."""
-    plan = subparsers.add_parser("plan", help="plan trajectories (swing-free: seed chapter 5)")
+    plan = subparsers.add_parser("plan", help="plan trajectories (swing-free: Palunko chapter 5)")
     kinds = plan.add_subparsers(dest="plan_kind", required=True, metavar="KIND")
     swing = kinds.add_parser(
         "swing-free",
@@ -60,8 +60,8 @@ def add_plan_parser(subparsers: Any) -> None:
         choices=["kinematic", "closed-loop"],
         default="closed-loop",
         help=(
-            "dp: the vehicle with its tracking controller, or the seed's kinematic vehicle "
-            "(a double integrator: about 0.27 of the cubic on this plant, see the README)"
+            "dp: the vehicle with its tracking controller, or Palunko's kinematic vehicle "
+            "(a double integrator: about 0.27 of the cubic on this plant, see docs/planning.md)"
         ),
     )
     swing.add_argument(
@@ -116,7 +116,7 @@ def add_analyze_parser(subparsers: Any) -> Any:
     kinds = analyze.add_subparsers(dest="analyze_kind", required=True, metavar="KIND")
     psd = kinds.add_parser(
         "psd",
-        help="total power of the load-angle signals (Welch PSD), like the seed's table 5.1",
+        help="total power of the load-angle signals (Welch PSD), like Palunko's table 5.1",
         description=(
             "Total power of phi_L and theta_L [deg^2] from Welch's power spectral density. "
             "FILE: CSV with header t,phi,theta (s, rad), NPZ with arrays t, phi, theta, or a "

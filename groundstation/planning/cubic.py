@@ -1,4 +1,4 @@
-"""The seed's initial trajectory: cubic segments with zero velocity at both ends (chapter 5)."""
+"""Palunko's initial trajectory: cubic segments with zero velocity at both ends (chapter 5)."""
 
 from __future__ import annotations
 

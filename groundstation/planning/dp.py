@@ -1,12 +1,12 @@
-"""Swing-free trajectories by dynamic programming (seed section 5.2, equations 5.1-5.13).
+"""Swing-free trajectories by dynamic programming (Palunko section 5.2, equations 5.1-5.13).
 
-``solve_lq`` is the seed's backward recursion for a time-varying linear system
+``solve_lq`` is Palunko's backward recursion for a time-varying linear system
 ``q_{k+1} = A_k q_k + B_k u_k`` (5.1) and the quadratic stage cost (5.3)
 
     Gamma_k = q_k^T y_k + u_k^T z_k + 1/2 [q_k^T Q_k q_k + 2 q_k^T R_k u_k + u_k^T S_k u_k]
 
 with the value function ``Lambda_i = nu_i^T q + 1/2 q^T W_i q`` (5.4), H_1..h_5 of (5.7), the
-input ``u_i = -H_3i^-1 (H_2i^T q_i + h_5i)`` (5.8; the seed's text has a typo, H_3i for
+input ``u_i = -H_3i^-1 (H_2i^T q_i + h_5i)`` (5.8; Palunko's text has a typo, H_3i for
 H_2i^T), and the recursions (5.9) from ``nu_N = y_N``, ``W_N = Q_N`` (5.10).
 
 ``plan_dp`` applies it to the load model of ``swing.py``: per segment the state is
@@ -17,7 +17,7 @@ and the input is the reference acceleration (5.11): the vehicle is kinematic, a 
 integrator. The objective is minimum energy plus the terminal penalty on the final-state error
 (5.12): goal position, zero velocity, zero load angles and rates. The previous acceleration in
 the state lets the stage cost also weigh the change of acceleration (a cross term R_k, as the
-seed's 5.14 has one) and the terminal penalty hold the last acceleration at zero: the plant's
+Palunko's 5.14 has one) and the terminal penalty hold the last acceleration at zero: the plant's
 load angles are measured from the thrust axis, so an acceleration step at the end of the move
 reads as a swing of about ``step / g`` although the load itself is at rest.
 
@@ -30,7 +30,7 @@ is planned on its own, rest to rest.
 vehicle with its tracking controller. On the reference plant the kinematic vehicle's plan leaves
 the real vehicle about 9 cm past the goal when the move ends, and its correction reads as swing
 (residual ratio about 0.27); planning with the controller in the model brings it to about 0.01.
-Both are model-based and lose most of that with a 20% wrong cable length (seed figure 5.10).
+Both are model-based and lose most of that with a 20% wrong cable length (Palunko figure 5.10).
 """
 
 from __future__ import annotations
@@ -271,7 +271,7 @@ def _plan_segment(
         error = q[-1] - goal_state
         return float(running + 0.5 * error @ P_end @ error)
 
-    # First pass: the seed's cubic, sampled at the middle of each hold interval.
+    # First pass: Palunko's cubic, sampled at the middle of each hold interval.
     s = (np.arange(steps) + 0.5) / steps
     u_nom = np.outer(6.0 * (1.0 - 2.0 * s) / duration_s**2, goal - start)
     q_nom = _rollout(q0, u_nom, dt, model)
@@ -428,7 +428,7 @@ def plan_dp_closed_loop(
     problem: SwingFreeProblem, tracking: TrackingModel, config: ClosedLoopDPConfig | None = None
 ) -> PlanResult:
     """DP on the closed-loop model: the reference is planned so that the *tracking* vehicle
-    and its load end at rest. An extension of the seed's method (its kinematic vehicle cannot
+    and its load end at rest. An extension of Palunko's method (its kinematic vehicle cannot
     see the cascade's lag; see ``TrackingModel``). The model is linear, so one LQ pass per
     axis is the optimum; north and east use ``tracking``, down stays kinematic (no swing)."""
     config = config or ClosedLoopDPConfig()

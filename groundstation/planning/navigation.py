@@ -20,7 +20,7 @@ vehicle. Obstacles are axis-aligned boxes (NED, metres). For each segment the pl
    (the vehicle with its PX4-like cascade and the load, linear, per horizontal axis), chained
    from segment to segment, so each segment starts from the swing the previous one left.
 
-A deviation from the seed: it generates each segment with its DP (section 5.2), the allowed
+A deviation from Palunko: it generates each segment with its DP (section 5.2), the allowed
 angle entering the terminal target x_F of (5.12). Here the segment is a minimum-jerk profile
 whose duration is searched on the 50 Hz grid against the predicted swing: the constraint is on
 the whole segment, not only its end, and the search is a few milliseconds per segment. The
@@ -29,13 +29,13 @@ body (the load pulls it off the line, it overshoots corners) comes within ``VEHI
 of an obstacle (on the maze this never binds: the gaps leave the vehicle 0.04 m predicted,
 0.039 m flown).
 
-The seed found (section 7.1, its third and fourth cases) that the allowed angle of a segment
+Palunko found (section 7.1, its third and fourth cases) that the allowed angle of a segment
 must account for the next segment: the load arrives at the waypoint swinging and keeps that
 swing into the next corridor. ``planner-current`` limits segment i by its own angle;
-``planner-next`` by ``min(angle_i, angle_i+1)`` (the seed's text says "the next segment, not
+``planner-next`` by ``min(angle_i, angle_i+1)`` (Palunko's text says "the next segment, not
 the current one"; the minimum keeps the current corridor safe as well).
 
-Four cases (the seed's figures 7.4-7.5):
+Four cases (Palunko's figures 7.4-7.5):
 
 - ``swing-free``: the closed-loop DP (``dp.plan_dp_closed_loop``), each segment in the
   mission's ``segment_duration_s``, load at rest at every waypoint;

@@ -1,25 +1,25 @@
 """Model-free swing-free trajectories: a 10th-order Taylor polynomial per moving axis whose
-coefficients Nelder-Mead learns from flights on a plant (seed section 5.3, 5.15-5.22).
+coefficients Nelder-Mead learns from flights on a plant (Palunko section 5.3, 5.15-5.22).
 
 Each axis that moves is ``f(t) = sum_k f_k t^k / k!`` (5.15) on ``[0, T]``. The cost of a
 coefficient vector is the value function (5.21) plus the penalties (5.22, 5.18):
 
 - ``V``: the load's swing after the move, ``eta^T Q eta`` with ``eta = [phi_L, theta_L,
   phi_L' / omega, theta_L' / omega]`` in degrees, ``Q = I``, averaged over the
-  ``value_window_s`` after the move ends. The seed takes ``eta`` at the single instant ``T``;
+  ``value_window_s`` after the move ends. Palunko takes ``eta`` at the single instant ``T``;
   on the full plant the vehicle still settles after ``T`` and the plant's angles include its
   tilt, so an average over a window measures what the residual swing measures.
 - ``F = P |[f(0) - X0, f(T) - XF, f'(0), f'(T), f''(0), f''(T)]|_1`` (5.22), plus ``P`` times the
-  integral of any velocity against the direction of travel (the seed's f'(t) > 0, 5.18).
+  integral of any velocity against the direction of travel (Palunko's f'(t) > 0, 5.18).
 
 The flights come from a ``Plant`` (``evaluate.InProcessPlant`` for offline work, or a live
 vehicle behind the same protocol); nothing here knows the plant's equations. Nelder-Mead is
 SciPy's; the initial simplex is flown as one batch.
 
 Constraint handling. With ``ConstraintHandling.PENALTY`` all eleven coefficients per axis are
-free and the boundary conditions are enforced only by ``F``, as in the seed. With
+free and the boundary conditions are enforced only by ``F``, as in Palunko. With
 ``ConstraintHandling.ELIMINATE`` (the default) the six boundary conditions are solved for, as
-the seed does for its initial coefficients: the free parameters ``b`` shape
+Palunko does for its initial coefficients: the free parameters ``b`` shape
 ``f = X0 + D (10 s^3 - 15 s^4 + 6 s^5 + s^3 (1 - s)^3 sum_j b_j P_j(2 s - 1))`` with ``s = t / T``
 and Legendre polynomials ``P_0..P_4`` (degree 10, every boundary condition exact), so ``F`` is
 zero up to rounding and only the velocity-sign penalty can act. In the 11-dimensional penalized
@@ -110,7 +110,7 @@ def initial_parameters(handling: ConstraintHandling) -> np.ndarray:
 def taylor_coefficients(
     sigma: np.ndarray, start_m: float, distance_m: float, duration_s: float
 ) -> np.ndarray:
-    """The seed's f_k of (5.15), ``f(t) = sum f_k t^k / k!``."""
+    """Palunko's f_k of (5.15), ``f(t) = sum f_k t^k / k!``."""
     k = np.arange(len(sigma))
     f = distance_m * sigma * np.array([factorial(int(i)) for i in k]) / duration_s**k
     f[0] += start_m

@@ -1,11 +1,11 @@
-"""The planners' ``Plant`` for a payload shared by several vehicles (seed section 7.2).
+"""The planners' ``Plant`` for a payload shared by several vehicles (Palunko section 7.2).
 
 N vehicles in a ring formation around the trajectory carry one payload on a cable each
 (``sim_link``'s ``PayloadFleet``: the same plant as ``python -m sim_link --load shared``). Each
 vehicle flies the trajectory plus its ring offset, as followers in a synchronized formation
 do. The flight log's "load angles" are the payload's swing: the direction from the formation's
 centroid (of the suspension points) to the payload, as angles (phi, theta) from the vertical in
-the seed's convention (e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]), here in the
+Palunko's convention (e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]), here in the
 world frame; the logged position is that centroid's.
 
 Every flight starts from the same settled hover (the vehicles' integrators have taken up the
@@ -40,7 +40,7 @@ VIRTUAL = -2  # RingConsensus.parents: this slot's parent is the virtual leader 
 
 @dataclass(frozen=True)
 class RingConsensus:
-    """The followers of a consensus mission (seed section 7.2) as their vehicle processes fly
+    """The followers of a consensus mission (Palunko section 7.2) as their vehicle processes fly
     them: each adds kappa_i of eq. 7.4 with the boundary layer (``vehicle/consensus.py``, which
     the ground station may not import; the law is four lines) to its acceleration setpoint,
     from its own state and its parent's one sample old (the telemetry's delay), and the sum is

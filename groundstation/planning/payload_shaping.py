@@ -1,4 +1,4 @@
-"""Swing-free moves for a payload shared by several vehicles (seed section 7.2), learnt on the
+"""Swing-free moves for a payload shared by several vehicles (Palunko section 7.2), learnt on the
 fleet itself and kept inside the vehicles' speed and acceleration limits.
 
 Why not the slung-load planners: the payload hangs from a ring of cables that are all taut, so
@@ -153,7 +153,7 @@ class _Move:
 
 def swing_features(log: FlightLog, window_s: float, frequency_rad_s: float) -> np.ndarray:
     """The swing after the move as one vector: angles and rates / omega [deg] in the window,
-    scaled so that its squared norm is their mean square (Nelder-Mead's value, seed 5.21)."""
+    scaled so that its squared norm is their mean square (Nelder-Mead's value, Palunko 5.21)."""
     window = (log.t_s > log.move_end_s + 1e-9) & (log.t_s <= log.move_end_s + window_s + 1e-9)
     angles = np.degrees(log.load_angles_rad[window])
     rates = np.degrees(log.load_rates_rad_s[window]) / frequency_rad_s

@@ -1,4 +1,4 @@
-"""Input shaping (seed section 5.1): a trajectory convolved with a sequence of impulses.
+"""Input shaping (Palunko section 5.1): a trajectory convolved with a sequence of impulses.
 
 A shaper tuned to the swing's natural frequency ``omega`` and damping ratio ``zeta`` cancels the
 swing that the first part of the move starts with the swing of the later parts. With
@@ -14,10 +14,9 @@ consistent with the position reference. The shaped move lasts the base move plus
 duration.
 
 The cubic ends with an acceleration step (``6 d / T^2``), and so does each shaped copy, by its
-amplitude's share. The plant's load angles are measured from the thrust axis (the seed's), so
+amplitude's share. The plant's load angles are measured from the thrust axis (Palunko's), so
 when the vehicle levels out after the move they read about ``step / g`` although the load hangs
-still: on the reference maneuver that is all of ZV's and ZVD's residual (README, Swing-free
-planning).
+still: on the reference maneuver that is all of ZV's and ZVD's residual (docs/planning.md).
 """
 
 from __future__ import annotations
@@ -126,7 +125,7 @@ def plan_shaped(
     kind: ShaperKind = ShaperKind.ZVD,
     sample_period_s: float = 0.01,
 ) -> PlanResult:
-    """The seed's cubic chain through the waypoints, shaped for the model's swing mode.
+    """Palunko's cubic chain through the waypoints, shaped for the model's swing mode.
 
     Multi-waypoint chains are shaped as a whole: the shaped chain blends through the inner
     waypoints (the delayed copies overlap there) and the swing cancels after its end.

@@ -1,8 +1,8 @@
 """What the swing-free planners share: the problem, the result, and the load model.
 
-The load model is the seed's (chapter 5): the reference point is kinematic (a double integrator
+The load model is Palunko's (chapter 5): the reference point is kinematic (a double integrator
 driven by the reference acceleration) and the load is a pendulum hung from it. Angles follow the
-plant's convention (docs/conventions.md, seed section 2.3) with the suspension frame level, i.e.
+plant's convention (docs/conventions.md, Palunko section 2.3) with the suspension frame level, i.e.
 world-aligned: the cable direction is ``e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)]``
 (NED), so a north acceleration ``a`` swings the load back with
 ``theta'' = -(a cos(theta) + g sin(theta)) / l`` and an east acceleration gives
@@ -14,7 +14,7 @@ mass model includes the load), so, with the slow position loop out of the way, `
 acceleration of the centre of mass and the linearized swing obeys
 ``theta'' = -(1 + m/M) (a_ref + g theta) / l``: a pendulum of length ``l / (1 + m/M)`` driven by
 the reference. The reference plant swings freely at 4.43 rad/s = sqrt((1 + m/M) g / l), not at
-sqrt(g / l) = 4.04 rad/s. ``mass_ratio=0`` gives the seed's model (the vehicle tracks perfectly).
+sqrt(g / l) = 4.04 rad/s. ``mass_ratio=0`` gives Palunko's model (the vehicle tracks perfectly).
 """
 
 from __future__ import annotations
@@ -267,7 +267,7 @@ class TrackingModel:
     reference (position P, velocity PID with acceleration feed-forward, thrust tilt, attitude P,
     rate P), with the slung load's pull, linearized about hover.
 
-    The seed's DP assumes perfect tracking. On the reference plant the vehicle lags the
+    Palunko's DP assumes perfect tracking. On the reference plant the vehicle lags the
     reference by up to 9 cm and settles after the move through a slow mode at 1.2 rad/s, which
     the plant's load angles (measured from the thrust axis) show as swing; this model predicts
     the plant's load angle within 0.1 degree on the reference maneuver (see the tests). The gains

@@ -69,7 +69,7 @@ def add_tune_parser(subparsers: Any, controller_required: bool = True) -> argpar
     ``controller_required`` False and its own check."""
     tune = subparsers.add_parser(
         "tune",
-        help="self-tune a baseline controller on step responses (seed section 3.3)",
+        help="self-tune a baseline controller on step responses (Palunko section 3.3)",
         description=(
             "Minimize the integral of |error| of step responses axis by axis (inner loops "
             "first) with SciPy's Powell method under bounds, keeping the closed loop stable at "

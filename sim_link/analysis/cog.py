@@ -1,9 +1,9 @@
-"""A CoG change in flight (seed section 4.2.1, figures 4.4-4.6): hover, let the battery slip,
+"""A CoG change in flight (Palunko section 4.2.1, figures 4.4-4.6): hover, let the battery slip,
 measure how each controller copes.
 
 ``cog_step`` flies the slipping-battery scenario (``scenarios``) with any controller and load and
 returns the numbers; ``fly_cog_step`` returns the time series, ``plot_cog_step`` draws them as
-the seed's figures (position, attitude, CoG and its estimate).
+Palunko's figures (position, attitude, CoG and its estimate).
 """
 
 from __future__ import annotations
@@ -185,7 +185,7 @@ def cog_step(
     default 15 s run), ``stable`` (no NaN, the error stayed below 3 m and the tilt below 60
     degrees), the true CoG before and after, and for adaptive-fl the estimate at the end with
     ``cog_estimate_error_fraction`` = |estimate - true| / |true| (and the same for x, y alone).
-    With ``plot_path`` it also draws the seed's figures 4.4-4.6 there (PNG).
+    With ``plot_path`` it also draws Palunko's figures 4.4-4.6 there (PNG).
     """
     run = fly_cog_step(
         controller,
@@ -205,7 +205,7 @@ def cog_step(
 
 
 def plot_cog_step(run: CogStepRun, path: str | Path) -> None:
-    """Position, attitude and CoG (true and estimated) over time, as the seed's figures
+    """Position, attitude and CoG (true and estimated) over time, as Palunko's figures
     4.4-4.6."""
     from sim_link.analysis.plotting import pyplot
 

@@ -1,4 +1,4 @@
-"""The CoG scenarios of the seed's chapter 4, shared by the analyses.
+"""The CoG scenarios of Palunko's chapter 4, shared by the analyses.
 
 - A slipping battery: hovering at 1.5 m, the vehicle's CoG steps from the origin to
   ``SLIPPED_BATTERY_COG_M`` = (2, 2, 0) cm at t = 5 s.

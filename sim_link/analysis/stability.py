@@ -1,4 +1,4 @@
-"""Closed-loop eigenvalues at hover (seed section 4.1, figures 4.1 and 4.2).
+"""Closed-loop eigenvalues at hover (Palunko section 4.1, figures 4.1 and 4.2).
 
 The closed loop is linearized numerically as what it is, a sampled-data system: the map F from
 (plant state, controller state) at one controller tick to the next (the law's update, then

@@ -1,10 +1,10 @@
-"""Self-tuning of the baseline controllers (seed section 3.3, figure 3.7).
+"""Self-tuning of the baseline controllers (Palunko section 3.3, figure 3.7).
 
 Starting from a stable design, the gains are tuned axis by axis to minimize the integral of the
-absolute tracking error of a step response, J = int |e| dt (seed eq. 3.5), with SciPy's Powell
+absolute tracking error of a step response, J = int |e| dt (Palunko eq. 3.5), with SciPy's Powell
 method under bounds. Inner loops first (roll, pitch, yaw attitude steps in ATTITUDE mode), then
 the outer ones (x, y, z position steps), so each stage sees the loops it sits on already tuned;
-the jump in the cost when the next axis starts is the seed's "hybrid behaviour". Stability is
+the jump in the cost when the next axis starts is Palunko's "hybrid behaviour". Stability is
 kept twice: the bounds keep every loop a lead network (pole above zero) or a positive PID within
 a factor of the initial design, and after each stage the closed-loop eigenvalues at hover
 (``stability.hover_eigenvalues``) must all have negative real parts, else the stage is undone.

@@ -1,6 +1,6 @@
 """A PX4-like multicopter cascade: position P, velocity PID, thrust vector, attitude P, rate PID,
 mixer (PX4's mc_pos_control and mc_att_control structure, and its control allocator's sequential
-desaturation; seed section 3.1 for the cascade idea).
+desaturation; Palunko section 3.1 for the cascade idea).
 
 The gains are SI (accelerations per unit error), not PX4's normalized units; the defaults follow
 PX4's default values where the two agree in meaning (MPC_XY_P, MPC_XY_VEL_*_ACC, MPC_Z_*,

@@ -1,9 +1,9 @@
-"""Input-output feedback linearization (seed section 3.2) and its model-reference adaptive
+"""Input-output feedback linearization (Palunko section 3.2) and its model-reference adaptive
 version for an unknown centre of gravity (section 4.2).
 
 Model and outputs
 -----------------
-The nominal model is the seed's rigid body (2.5, 2.8, 2.11) with the CoG at the body origin:
+The nominal model is Palunko's rigid body (2.5, 2.8, 2.11) with the CoG at the body origin:
 world NED position p, velocity v, ZYX Euler angles eta = (phi, theta, psi), body rates omega,
 
     m v'      = m g e_z - T R e_z + R F_d(v)               (thrust T along body -z)
@@ -18,24 +18,24 @@ degree 2:
 
 and the decoupling matrix alpha(q) = diag(-cos(phi) cos(theta)/m, W I^-1) is nonsingular away
 from |phi|, |theta| = 90 deg, so u = alpha^-1 (-b(q) + vartheta) makes y'' = vartheta, and
-vartheta = y_ref'' + K_d (y_ref' - y') + K_p (y_ref - y) places the poles (seed 3.2: tau =
+vartheta = y_ref'' + K_d (y_ref' - y') + K_p (y_ref - y) places the poles (Palunko 3.2: tau =
 C(nu) nu + D nu + G(eta) + M vartheta on these outputs).
 
-Zero dynamics (seed 3.2, Theorem 3.2.1)
+Zero dynamics (Palunko 3.2, Theorem 3.2.1)
 ---------------------------------------
 The total relative degree is 2 + 2 + 2 + 2 = 8 < n = 12, so the system is only partially
 linearizable and four states are left over: x, y and their rates. Holding the outputs at zero
 (z, phi, theta, psi = 0 for all t, hence level and T = m g) leaves, on the set Z* where the
 outputs and their first derivatives vanish,
 
-    x'' = -(c_x/m) x',   y'' = -(c_y/m) y'      (seed 3.4; c = linear damping)
+    x'' = -(c_x/m) x',   y'' = -(c_y/m) y'      (Palunko 3.4; c = linear damping)
 
 Each is a second-order linear system with eigenvalues 0 and -c/m: every trajectory converges to
 the equilibrium subspace (x, y constant, zero velocity), so the zero dynamics are stable (not
 asymptotically: position is neutral). With the hummingbird's damping 0.05 N s/m, c/m = 0.1 1/s.
 This is what licenses the design: the linearized outputs can be driven by pole placement while
 the zero dynamics stay bounded, and an outer cascade (x, y) -> desired acceleration ->
-(phi_ref, theta_ref) then stabilizes the neutral part, as in the seed's Figure 3.4.
+(phi_ref, theta_ref) then stabilizes the neutral part, as in Palunko's Figure 3.4.
 
 Outer loop: a_xy = a_ref + k_d (v_ref - v) + k_p (p_ref - p); with the z loop's vartheta_z this
 gives the specific force a - g e_z, whose direction sets (phi_ref, theta_ref) at the commanded
@@ -46,12 +46,12 @@ Unmodelled CoG (section 4.1)
 ----------------------------
 The plain law (``fl``) uses the nominal model, CoG at the origin. A CoG offset r_G adds the
 gravity torque r_G x m g R^T e_z and couples translation and rotation; it is a perturbation
-Delta f that violates the robust-linearization conditions (seed 4.2, 4.3), and with no
+Delta f that violates the robust-linearization conditions (Palunko 4.2, 4.3), and with no
 integrator the PD loops leave a steady attitude and position error.
 
 Adaptive law (section 4.2)
 --------------------------
-About the body origin the CoG enters linearly (seed 4.6):
+About the body origin the CoG enters linearly (Palunko 4.6):
 
     force:  m (v_b' + omega x v_b) + m (S(omega') + S(omega)^2) r_G = F
     torque: I_O omega' + omega x I_O omega - m S(a_b) r_G = T,   a_b = R^T (v' - g e_z)
@@ -61,7 +61,7 @@ so the certainty-equivalence law adds Phi(nu, eta) r_hat with the regressor (eq.
     Phi_tau = -m S(a_b)                         (torque rows)
     Phi_z   = m [R (S(omega') + S(omega)^2)]_z  (world-z force row)
 
-Deviation from the seed: Phi is evaluated on measured signals, not on the commanded
+Deviation from Palunko: Phi is evaluated on measured signals, not on the commanded
 accelerations vartheta. a_b is the specific force the thrust and damping produce, (0, 0, -T/m)
 + D v_b / m in the body frame, and omega' the body rates differenced over one tick. With
 vartheta in their place, a wrong estimate makes the outer loop command an acceleration the

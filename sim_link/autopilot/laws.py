@@ -2,7 +2,7 @@
 
 - ``cascade``: PX4's cascade (position P, velocity PID, attitude P, rate PID), the default
   (``controller``).
-- ``lead-lag``: the seed's cascade of lead-lag (PD) loops, no integrators (section 3.1;
+- ``lead-lag``: Palunko's cascade of lead-lag (PD) loops, no integrators (section 3.1;
   ``lead_lag``).
 - ``fl``: input-output feedback linearization on (z, roll, pitch, yaw) with an outer x/y
   cascade, on the nominal model (section 3.2; ``feedback_linearization``).

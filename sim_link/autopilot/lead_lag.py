@@ -1,6 +1,6 @@
-"""The seed's baseline controller (section 3.1): a cascade of lead-lag controllers, no integrators.
+"""Palunko's baseline controller (section 3.1): a cascade of lead-lag controllers, no integrators.
 
-Designed on the model linearized about hover (seed eq. 3.1), one loop per axis:
+Designed on the model linearized about hover (Palunko eq. 3.1), one loop per axis:
 
     x error  --C_x-->  a_x   \\                       pitch error --C_pitch--> pitch accel
                               > heading frame -> refs                                     \\
@@ -8,9 +8,9 @@ Designed on the model linearized about hover (seed eq. 3.1), one loop per axis:
                                 roll  =  a_right / g   yaw error   --C_yaw-->   yaw accel   /
     z error  --C_z-->  a_z  ->  thrust = m (g - a_z)
 
-The cascade sits over (pitch <-> x) and (roll <-> y) as in the seed's Figure 3.1. Each C is a
+The cascade sits over (pitch <-> x) and (roll <-> y) as in Palunko's Figure 3.1. Each C is a
 lead network ``C(s) = K (1 + s/z) / (1 + s/p)`` with p > z: DC gain K, zero z, pole p [rad/s]. A
-lead network is a PD controller with a filtered derivative, which is what the seed's "lead-lag
+lead network is a PD controller with a filtered derivative, which is what Palunko's "lead-lag
 (PD)" cascade amounts to; with no integrator, a constant disturbance such as the gravity torque
 of a shifted CoG leaves a steady error (seed Figure 4.4). Angular accelerations become torques
 through the nominal inertia only (a linear design: no gyroscopic cancellation).
@@ -170,7 +170,7 @@ def update(x: np.ndarray, cs: np.ndarray, c: np.ndarray, sp: np.ndarray, dt: flo
         yaw = np.empty(2)
         lc.yaw_reference(cs, sp, q, dt, yaw)
         ref[2] = yaw[0]
-        # Hover linearization (seed 3.1): x'' = -g pitch, y'' = g roll in the heading frame.
+        # Hover linearization (Palunko 3.1): x'' = -g pitch, y'' = g roll in the heading frame.
         cy = math.cos(euler[2])
         sy = math.sin(euler[2])
         forward = cy * acc[0] + sy * acc[1]

@@ -1,4 +1,4 @@
-"""Pure physics of the quadrotor-load system (seed chapter 2). No sockets, no clocks."""
+"""Pure physics of the quadrotor-load system (Palunko chapter 2). No sockets, no clocks."""
 
 from sim_link.physics.params import (
     GRAVITY_M_S2,

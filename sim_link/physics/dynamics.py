@@ -1,4 +1,4 @@
-"""Compiled dynamics of the quadrotor, optionally with a slung load (seed chapter 2).
+"""Compiled dynamics of the quadrotor, optionally with a slung load (Palunko chapter 2).
 
 The quadrotor (with any fixed load merged in) is one rigid body; the slung load is a point mass
 on a rigid cable. The coupled equations are Kane's equations in the generalized speeds
@@ -8,10 +8,10 @@ on a rigid cable. The coupled equations are Kane's equations in the generalized 
 so the load's force and torque on the vehicle (seed 2.15, 2.16) come out of the mass matrix and
 need no separate tension solve. With the load position p_L = p + R (rho_H + l e(phi_L, theta_L))
 and e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)] in the suspension frame, which
-stays parallel to the body frame (seed section 2.3), each body contributes J^T m J to the mass
+stays parallel to the body frame (Palunko section 2.3), each body contributes J^T m J to the mass
 matrix and J^T (F - m b) to the right-hand side, where a = J du/dt + b is its acceleration.
-The 6x6 rigid-body block is exactly the seed's M (eq. 2.11) rotated into NED velocities; the
-velocity-product terms are the seed's C(nu) nu. Details: docs/physics.md.
+The 6x6 rigid-body block is exactly Palunko's M (eq. 2.11) rotated into NED velocities; the
+velocity-product terms are Palunko's C(nu) nu. Details: docs/physics.md.
 
 Everything here works on flat float64 arrays so numba can compile it; ``Plant`` in ``plant.py``
 is the typed public face. No sockets, no clocks, no global random state.
@@ -266,7 +266,7 @@ def derivative(
     g = p[P_GRAVITY]
     gx, gy, gz = p[P_COG], p[P_COG + 1], p[P_COG + 2]
 
-    # Body-frame force at the origin (thrust and the seed's damping D nu) and torque.
+    # Body-frame force at the origin (thrust and Palunko's damping D nu) and torque.
     vbx = r00 * vx + r10 * vy + r20 * vz
     vby = r01 * vx + r11 * vy + r21 * vz
     vbz = r02 * vx + r12 * vy + r22 * vz
@@ -281,7 +281,7 @@ def derivative(
     n = 8 if has_load else 6
     ws = np.zeros((8, 9))  # mass matrix | right-hand side
 
-    # Rigid body (seed 2.5, 2.8, 2.11): M = [[m I, -m R S(r_G)], [sym, I_o]].
+    # Rigid body (Palunko 2.5, 2.8, 2.11): M = [[m I, -m R S(r_G)], [sym, I_o]].
     rs00 = r01 * gz - r02 * gy  # (R S(r_G)), column by column
     rs10 = r11 * gz - r12 * gy
     rs20 = r21 * gz - r22 * gy

@@ -74,8 +74,8 @@ class QuadrotorParams:
     turning at w rad/s gives thrust ``thrust_coefficient * w**2`` along body -z and a yaw
     moment ``yaw_moment_coefficient * w**2`` (positive about body z for CCW rotors).
 
-    ``inertia_kg_m2`` is about the body origin (the seed's I_A, section 2.1), diagonal or a full
-    symmetric tensor. Damping is the seed's diagonal D on body velocities and rates.
+    ``inertia_kg_m2`` is about the body origin (Palunko's I_A, section 2.1), diagonal or a full
+    symmetric tensor. Damping is Palunko's diagonal D on body velocities and rates.
     """
 
     name: str
@@ -129,7 +129,7 @@ class QuadrotorParams:
 
 @dataclass(frozen=True)
 class FixedLoad:
-    """A load rigidly gripped by the vehicle (seed section 2.2).
+    """A load rigidly gripped by the vehicle (Palunko section 2.2).
 
     ``position_frd_m`` is the load's centre of mass in the body frame; ``inertia_kg_m2`` is
     about that centre, diagonal or full (products of inertia allowed).
@@ -157,9 +157,9 @@ class FixedLoad:
 
 @dataclass(frozen=True)
 class SlungLoad:
-    """A point mass on a cable from a suspension point fixed to the body (seed section 2.3).
+    """A point mass on a cable from a suspension point fixed to the body (Palunko section 2.3).
 
-    ``suspension_point_frd_m`` is measured from the body origin (the seed measures rho_H from
+    ``suspension_point_frd_m`` is measured from the body origin (Palunko measures rho_H from
     the CoG; with the reference CoG at the origin the two agree).
     """
 
@@ -201,7 +201,7 @@ hummingbird = QuadrotorParams(
     linear_damping_n_s_m=(0.05, 0.05, 0.05),
     angular_damping_n_m_s=(1e-4, 1e-4, 1e-4),
 )
-"""AscTec Hummingbird, the seed's experimental platform (the reference vehicle)."""
+"""AscTec Hummingbird, Palunko's experimental platform (the reference vehicle)."""
 
 REFERENCE_SLUNG_LOAD = SlungLoad(mass_kg=0.1, cable_length_m=0.6)
 """The reference scenario's load: 0.1 kg on a 0.6 m cable hung from the body origin."""
@@ -230,9 +230,9 @@ class RigidBody:
 def combine_rigid_body(
     params: QuadrotorParams, cog_offset_m: Sequence[float], load: Load | None
 ) -> RigidBody:
-    """Merge vehicle, CoG offset and fixed load into one body (seed's M_FL, section 2.2).
+    """Merge vehicle, CoG offset and fixed load into one body (Palunko's M_FL, section 2.2).
 
-    The vehicle's inertia is taken about the origin whatever its CoG offset (the seed keeps I_A
+    The vehicle's inertia is taken about the origin whatever its CoG offset (Palunko keeps I_A
     when r_G moves); a fixed load adds its mass at its position, its own inertia, and the
     parallel-axis term, which brings in the products of inertia.
     """

@@ -26,7 +26,7 @@ Vector3 = tuple[float, float, float]
 class VehicleState:
     """One sample of the plant. NED world, FRD body; quaternion rotates body to NED.
 
-    ``load_angles_rad`` are the seed's (phi_L, theta_L), measured in the suspension frame,
+    ``load_angles_rad`` are Palunko's (phi_L, theta_L), measured in the suspension frame,
     which stays parallel to the body frame. Without a slung load, load fields are zero and
     ``load_position_ned_m`` is the body origin. ``load_taut`` is False while the load rests on
     the ground (cable slack).

@@ -1,4 +1,4 @@
-"""One payload carried by several vehicles, each on its own cable (seed section 7.2).
+"""One payload carried by several vehicles, each on its own cable (Palunko section 7.2).
 
 The payload is a point mass; cable i joins it to vehicle i's suspension point. A cable is
 unilateral: taut, it pulls both ends with tension ``k * stretch + c * stretch_rate`` (never
@@ -12,7 +12,7 @@ point would also feel the cable's torque, which this coupling leaves out.
 The payload rests on the ground (NED ``z = ground_z``) until the cables lift it; contact is
 inelastic with full friction while it rests.
 
-Conventions: NED world frame, SI units. Per-cable "load angles" are reported as the seed
+Conventions: NED world frame, SI units. Per-cable "load angles" are reported as Palunko
 defines them for a slung load (section 2.3): the cable direction in the frame parallel to the
 vehicle's body, e = [cos(phi) sin(theta), -sin(phi), cos(theta) cos(phi)].
 """
@@ -54,7 +54,7 @@ class CableSample:
     """What vehicle i's load sensor reports for its cable and the payload."""
 
     angles_rad: tuple[float, float]
-    """(phi_L, theta_L) of the cable in the frame parallel to the body (seed section 2.3)."""
+    """(phi_L, theta_L) of the cable in the frame parallel to the body (Palunko section 2.3)."""
     rates_rad_s: tuple[float, float]
     payload_position_ned_m: tuple[float, float, float]
     payload_velocity_ned_m_s: tuple[float, float, float]

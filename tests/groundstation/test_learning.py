@@ -73,7 +73,7 @@ def test_agent_state_and_reward_on_the_plant() -> None:
 def test_agent_improves_the_load_tracking_on_the_plant() -> None:
     """Online learning on the full plant: after 800 steps (40 s at 20 Hz) the greedy policy
     tracks the line better than the policy it started from (h_0 of ``initial_theta``). Not
-    every seed does this well within 800 steps (see the README); this one is the CLI's
+    every seed does this well within 800 steps (see docs/learning.md); this one is the CLI's
     ``--seed 1``. The naive first policy (steer towards the error only), all the LQ terms and
     exploration from 1, without the previous action in the state: the agent's first defaults.
     (With the previous action in the state, as the defaults have, this naive start ends

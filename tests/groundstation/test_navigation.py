@@ -1,4 +1,4 @@
-"""The mid-level planner (seed 7.1): geometry with known answers, the swing prediction, the
+"""The mid-level planner (Palunko 7.1): geometry with known answers, the swing prediction, the
 four cases on the shipped maze flown on the full plant, and the mission's obstacle checks."""
 
 from __future__ import annotations

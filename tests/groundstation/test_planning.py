@@ -140,7 +140,7 @@ def test_tracking_model_has_the_plant_swing_mode() -> None:
     assert abs(swing.imag) == pytest.approx(4.426, abs=0.01)
 
 
-# --- the LQ recursion (seed 5.1-5.13) against independent solutions ---------------------------
+# --- the LQ recursion (Palunko 5.1-5.13) against independent solutions ---------------------------
 
 
 def _random_lq(seed: int, N: int = 6, n: int = 3, m: int = 2) -> dict[str, np.ndarray]:
@@ -242,7 +242,7 @@ def test_dp_meets_the_boundary_conditions_and_ends_swing_free_in_its_model() -> 
     final = np.array(result.details["final_load_state"][0])
     assert np.max(np.abs(final)) < 1e-5  # load at rest, in the model
     assert result.details["converged"]
-    assert 2 <= result.iterations <= 6  # the seed needs three passes
+    assert 2 <= result.iterations <= 6  # Palunko needs three passes
 
 
 def test_dp_is_consistent_position_velocity_acceleration() -> None:

@@ -108,7 +108,7 @@ def test_each_method_beats_the_cubic_on_the_plant(
     flown: dict[str, tuple[float, PlanResult | None]], method: str
 ) -> None:
     cubic_residual = flown["cubic"][0]
-    assert cubic_residual > 4.0  # the cubic really leaves the load swinging (seed: ~6 deg)
+    assert cubic_residual > 4.0  # the cubic really leaves the load swinging (Palunko: ~6 deg)
     assert flown[method][0] < 0.5 * cubic_residual
 
 

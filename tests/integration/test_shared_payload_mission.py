@@ -1,7 +1,7 @@
 """``loadlift sitl --mission consensus-payload``: four vehicle processes carry one payload
 through the whole stack, each following a virtual leader in consensus. Two full missions (the
 plan and its cubic baseline, about 3 minutes): marked slow, outside the default suite; run with
-``pytest -m slow``. The bounds are looser than the issue's targets (the README gives the
+``pytest -m slow``. The bounds are looser than the issue's targets (docs/consensus.md gives the
 measured numbers): the test guards the mechanism (a still start, the ring kept apart, the
 plan far better than the cubic flown the same way), not a busy machine's timing."""
 

@@ -387,9 +387,12 @@ def test_offboard_position_yaw_step_turns_like_px4(sim: SimLinkProcess, aio: Aio
             await aio.first_matching(
                 tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3
             )
+            # A second of offboard hover at the take-off heading, so the step starts from a
+            # steady hold: a window of time, nothing to await.
             await asyncio.sleep(1.0)
             t0 = time.monotonic()
             await off.set_position_ned(PositionNedYaw(*target, yaw_deg))
+            # The turn is watched for 10 s (it must arrive within 8 s and then stay): a window.
             await asyncio.sleep(10.0)
             t1 = time.monotonic()
             await off.stop()

@@ -162,7 +162,7 @@ def test_a_mission_flies_over_a_delayed_zenoh_link_without_a_failsafe(
     )
     assert flown["failsafe_events"] == 0, vehicle.output
     assert summary["start_margin_s"] > 0.0  # the start reached the vehicle before it was due
-    # The clean run's residual is 0.06-0.09 deg (README); the cubic's is 5.1.
+    # The clean run's residual is 0.06-0.09 deg (docs/planning.md); the cubic's is 5.1.
     assert flown["residual_swing_deg"] <= 0.15, summary
     # The relay really delayed the traffic, and a lot of it went through.
     assert relay.least_delay_s >= DELAY_S - 0.005

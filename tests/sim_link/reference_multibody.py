@@ -4,10 +4,10 @@ It exists to cross-check ``sim_link.physics`` and deliberately shares no dynamic
 (only the parameter dataclasses and the gravity constant). The formulation differs from the
 plant's Kane's equations in load angles:
 
-* The vehicle is a rigid body in the seed's / Fossen's body-frame form (seed eqs. 2.5, 2.8):
+* The vehicle is a rigid body in Palunko's / Fossen's body-frame form (Palunko eqs. 2.5, 2.8):
   state = origin position (NED), origin velocity nu_1 (body FRD), attitude quaternion
-  (w, x, y, z, body to NED), body rates nu_2. Its mass matrix is the seed's M (eq. 2.11) with the
-  CoG offset r_G and the inertia I_o about the body origin; damping is the seed's D nu.
+  (w, x, y, z, body to NED), body rates nu_2. Its mass matrix is Palunko's M (eq. 2.11) with the
+  CoG offset r_G and the inertia I_o about the body origin; damping is Palunko's D nu.
 * The load is a free point mass in Cartesian NED coordinates (position, velocity). The cable is
   the holonomic constraint C = (|p_L - p_H|^2 - l^2) / 2 = 0, enforced by a Lagrange multiplier
   (the cable tension over its length) solved together with the accelerations, with Baumgarte
@@ -54,7 +54,7 @@ ROTORS = slice(19, 23)  # rotor speeds [rad/s] (only when driven by rotor comman
 
 @dataclass(frozen=True)
 class InitialConditions:
-    """Initial state in the plant's terms (load angles in the seed's convention)."""
+    """Initial state in the plant's terms (load angles in Palunko's convention)."""
 
     position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -143,7 +143,7 @@ def quaternion_rate(q: np.ndarray, omega_body: np.ndarray) -> np.ndarray:
 
 
 def cable_direction_frd(phi: complex | float, theta: complex | float) -> np.ndarray:
-    """The seed's rho_L / l = R_y(theta) R_x(phi) e_z, as the matrix product (section 2.3).
+    """Palunko's rho_L / l = R_y(theta) R_x(phi) e_z, as the matrix product (section 2.3).
 
     Written with the rotation matrices rather than the expanded vector so that the two forms are
     checked against each other when the plant is compared with this reference. Works on complex
@@ -187,7 +187,7 @@ class ReferenceModel:
     w_max: float
     alpha: float
     beta: float
-    mass_matrix: np.ndarray  # the seed's M (eq. 2.11) about the origin, 6x6
+    mass_matrix: np.ndarray  # Palunko's M (eq. 2.11) about the origin, 6x6
     skew_hook: np.ndarray  # S(h)
 
 
@@ -289,7 +289,7 @@ def derivative(
     force = force - model.damping_lin * nu1 + gravity_body
     torque = torque - model.damping_ang * nu2 + cross(model.cog, gravity_body)
 
-    # Velocity-product terms of seed 2.5 and 2.8 (Fossen's C_RB(nu) nu), moved to the right.
+    # Velocity-product terms of Palunko 2.5 and 2.8 (Fossen's C_RB(nu) nu), moved to the right.
     rhs_f = force - m * cross(nu2, nu1) - cross(nu2, cross(nu2, mrg))
     rhs_t = torque - cross(nu2, inertia_o @ nu2) - cross(mrg, cross(nu2, nu1))
 
@@ -382,7 +382,7 @@ def energy(model: ReferenceModel, ys: np.ndarray) -> np.ndarray:
     rotations = rotation_from_quaternion(ys[:, Q])
     nu1, nu2 = ys[:, NU1], ys[:, NU2]
     m = model.mass
-    # 1/2 nu^T M nu with the seed's M about the origin.
+    # 1/2 nu^T M nu with Palunko's M about the origin.
     nu2_x_mrg = np.cross(nu2, model.first_moment)
     kinetic = 0.5 * (
         m * np.einsum("ni,ni->n", nu1, nu1)

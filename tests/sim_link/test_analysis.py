@@ -1,5 +1,5 @@
-"""The offline analyses: the CoG-step scenarios (seed 4.2.1), closed-loop stability at hover
-(seed 4.1), self-tuning (seed 3.3), and their CLI glue."""
+"""The offline analyses: the CoG-step scenarios (Palunko 4.2.1), closed-loop stability at hover
+(Palunko 4.1), self-tuning (Palunko 3.3), and their CLI glue."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def test_fl_and_lead_lag_fail_where_adaptive_fl_holds(
     assert cascade["stable"]
 
 
-def test_cog_step_plots_the_seed_figures(tmp_path: Path) -> None:
+def test_cog_step_plots_palunkos_figures(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     path = tmp_path / "cog.png"
     result = cog_step("adaptive-fl", "none", duration_s=8.0, plot_path=path)

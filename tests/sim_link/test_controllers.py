@@ -139,8 +139,8 @@ def test_adaptive_estimate_is_projected_onto_its_bounds() -> None:
     assert np.all(np.isfinite(errors)) and np.max(errors) < 1.0
 
 
-def test_fl_and_lead_lag_degrade_on_a_cog_step_as_the_seed_reports() -> None:
-    """Seed figures 4.4, 4.5: without adaptation the unbalanced vehicle is not held."""
+def test_fl_and_lead_lag_degrade_on_a_cog_step_as_palunko_reports() -> None:
+    """Palunko figures 4.4, 4.5: without adaptation the unbalanced vehicle is not held."""
     adaptive, _, _ = run_cog_step("adaptive-fl")
     adaptive_rms = np.sqrt(np.mean(adaptive[-500:] ** 2))
     for controller in ("fl", "lead-lag"):

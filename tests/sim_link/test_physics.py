@@ -1,4 +1,4 @@
-"""Physics cross-checks of the plant (seed chapter 2): conservation laws, pendulum periods,
+"""Physics cross-checks of the plant (Palunko chapter 2): conservation laws, pendulum periods,
 equilibria, an independent multibody reference, the integrator, contact and parameter checks.
 
 Every tolerance below was set from a measured error with a margin; the measured values are in
@@ -180,7 +180,7 @@ def test_energy_is_conserved_without_damping(load: SlungLoad, cog: tuple[float, 
 
 
 def test_damping_dissipates_energy() -> None:
-    """The seed's D nu takes energy out, monotonically: the energy function sees dissipation."""
+    """Palunko's D nu takes energy out, monotonically: the energy function sees dissipation."""
     plant = Plant(hummingbird, REFERENCE_SLUNG_LOAD, ground_z_ned_m=None)
     plant.reset(
         position_ned_m=(0.0, 0.0, -10.0),
@@ -619,9 +619,9 @@ def test_rk4_matches_dop853_on_the_plant_derivative() -> None:
 # CoG offset
 
 
-def test_cog_offset_torque_matches_seed_equations() -> None:
+def test_cog_offset_torque_matches_palunkos_equations() -> None:
     """Level, at rest, thrust m g at the origin, CoG at (0.02, 0.02, 0): gravity acting at r_G
-    is the only torque. Solve the seed's M nu' = tau - G (2.11 at nu = 0) directly, and check
+    is the only torque. Solve Palunko's M nu' = tau - G (2.11 at nu = 0) directly, and check
     the closed form nu2' = I_G^-1 (r_G x m g e_z), nu1' = r_G x nu2' (the CoG does not move)."""
     r_g = np.array([0.02, 0.02, 0.0])
     m = hummingbird.mass_kg

@@ -84,7 +84,7 @@ def test_boundary_layer_is_linear_inside_and_binary_outside() -> None:
 
 def test_binary_law_synchronizes_a_double_integrator_chain_in_finite_time() -> None:
     """Leader accelerates within a_max; follower 1 listens to it, follower 2 to follower 1. With
-    the seed's conditions the chain synchronizes; with the boundary layer it stays within it."""
+    Palunko's conditions the chain synchronizes; with the boundary layer it stays within it."""
     for gains, tolerance in (
         (GAINS, 0.02),
         (ConsensusGains(2.4, 1.2, 1.0, boundary_position_m=0.05, boundary_velocity_m_s=0.1), 0.06),
@@ -121,7 +121,7 @@ def test_binary_law_synchronizes_a_double_integrator_chain_in_finite_time() -> N
         ),
     ],
 )
-def test_gains_enforce_the_seeds_conditions(kwargs: dict, field: str) -> None:
+def test_gains_enforce_palunkos_conditions(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         ConsensusGains(**kwargs)
 
