@@ -136,7 +136,15 @@ def test_frames_a_vehicle_cannot_justify_are_refused_with_the_reason(
 ) -> None:
     pair = pair_factory("per-vehicle")
     link = pair.link
-    assert wait_until(lambda: (s := link.status(2)) is not None and s.frame.home, 15.0)
+    # Both GPS origins reported (each requested until it comes): a shared frame checks the
+    # origins it has, and without vehicle 1's it refused on the two vehicles' spacing instead.
+    assert wait_until(
+        lambda: all(
+            (s := link.status(i)) is not None and s.frame.home and s.frame.local_origin
+            for i in (1, 2)
+        ),
+        15.0,
+    )
     # A fleet origin 10 km away puts the vehicle outside its geofence.
     status = link.status(2)
     assert status is not None and status.frame.home is not None
@@ -193,4 +201,7 @@ def test_the_consensus_mission_meets_its_targets_with_every_vehicle_in_its_own_f
     origins = summary["frame"]["local_origins_ned_m"]
     for i in range(4):
         assert origins[str(i + 1)] == pytest.approx([0.0, SPACING_M * i, 0.0], abs=0.01)
-    assert summary["frame"]["formed_up_m"] == {}  # already in formation: nothing moved
+    # Already in formation: the frames put each vehicle at its spawn point, 2 m apart, so no
+    # vehicle moves more than its take-off drifted (up to 0.103 m seen on a loaded machine,
+    # over the form-up's 0.1 m threshold); a frame off by its offset would move it 2-6 m.
+    assert all(d <= 0.2 for d in summary["frame"]["formed_up_m"].values()), summary["frame"]
