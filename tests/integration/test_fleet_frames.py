@@ -49,6 +49,13 @@ class Pair:
         assert record is not None, f"vehicle {vehicle_id}: no telemetry"
         return np.array(record.telemetry.position_ned_m)
 
+    def frames_reported(self) -> bool:
+        """Both vehicles report their GPS origin and home (each requested until it comes)."""
+        return all(
+            (s := self.link.status(i)) is not None and s.frame.local_origin and s.frame.home
+            for i in (1, 2)
+        )
+
 
 @pytest.fixture
 def pair_factory(
@@ -82,13 +89,7 @@ def test_per_vehicle_frames_are_placed_in_the_fleet_frame_and_flown_there(
     link = pair.link
     # Before the fleet frame: each vehicle reports its own local frame (both about (0, 0)),
     # with the GPS origin, home and fix it will be placed by.
-    assert wait_until(
-        lambda: all(
-            (s := link.status(i)) is not None and s.frame.local_origin and s.frame.home
-            for i in (1, 2)
-        ),
-        15.0,
-    )
+    assert wait_until(pair.frames_reported, 15.0)
     for i in (1, 2):
         assert np.linalg.norm(pair.position(i)[:2]) < 0.05
         status = link.status(i)
@@ -136,15 +137,9 @@ def test_frames_a_vehicle_cannot_justify_are_refused_with_the_reason(
 ) -> None:
     pair = pair_factory("per-vehicle")
     link = pair.link
-    # Both GPS origins reported (each requested until it comes): a shared frame checks the
-    # origins it has, and without vehicle 1's it refused on the two vehicles' spacing instead.
-    assert wait_until(
-        lambda: all(
-            (s := link.status(i)) is not None and s.frame.home and s.frame.local_origin
-            for i in (1, 2)
-        ),
-        15.0,
-    )
+    # A shared frame checks the origins it has: without vehicle 1's it refused on the two
+    # vehicles' spacing instead.
+    assert wait_until(pair.frames_reported, 15.0)
     # A fleet origin 10 km away puts the vehicle outside its geofence.
     status = link.status(2)
     assert status is not None and status.frame.home is not None
