@@ -105,7 +105,8 @@ def sih_hover_drift(px4_dir: Path, folder: Path) -> dict[str, Any]:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
-    base = px4_sitl.free_instance_base(1)
+    slots = px4_sitl.reserve_instances(1)
+    base = slots.base
     workdir = folder / "sih-hover"
     instance = px4_sitl.start_instance(px4_dir, base, workdir, px4_sitl.MODEL_SIH, {})
     try:
@@ -138,6 +139,7 @@ def sih_hover_drift(px4_dir: Path, folder: Path) -> dict[str, Any]:
             link.close()
     finally:
         instance.stop()
+        slots.release()
     if not truth:
         raise RuntimeError("no SIH position samples")
     north = [p[0] for p in truth]

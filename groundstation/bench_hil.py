@@ -27,7 +27,13 @@ from sim_link.px4_airframe import parameter_environment
 
 
 def _one_fleet(px4_dir: Path, vehicles: int, duration_s: float, logs: Path) -> dict[str, Any]:
-    base = px4_sitl.free_instance_base(vehicles)
+    with px4_sitl.reserve_instances(vehicles) as slots:
+        return _one_fleet_in(px4_dir, slots.base, vehicles, duration_s, logs)
+
+
+def _one_fleet_in(
+    px4_dir: Path, base: int, vehicles: int, duration_s: float, logs: Path
+) -> dict[str, Any]:
     config = HilConfig(
         vehicles=vehicles,
         hil_port_base=px4_sitl.SIMULATOR_PORT_BASE + base,

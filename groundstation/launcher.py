@@ -304,13 +304,15 @@ def run_sitl(config: SitlConfig) -> int:
         return child, events
 
     px4_instances: list[px4_sitl.Px4Instance] = []
+    px4_slots: px4_sitl.InstanceSlots | None = None
     px4_base = 0
     if px4_dir is not None:
         try:
-            px4_base = px4_sitl.free_instance_base(vehicles)
+            px4_slots = px4_sitl.reserve_instances(vehicles)
         except px4_sitl.Px4Error as error:
             print(f"loadlift sitl: error: {error}", file=sys.stderr)
             return 1
+        px4_base = px4_slots.base
 
     def start_px4() -> None:
         """N PX4 instances. SIH: each spawns at its own point and keeps its own local frame,
@@ -464,6 +466,8 @@ def run_sitl(config: SitlConfig) -> int:
                 child.stop()
         for instance in px4_instances:  # the autopilots before the plant they fly
             instance.stop()
+        if px4_slots is not None:
+            px4_slots.release()
         for child in plant_children:
             child.stop()
         signal.signal(signal.SIGINT, previous_int)

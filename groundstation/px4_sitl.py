@@ -12,16 +12,19 @@ offboard/API link sends to UDP 14540+i, the ground-control link listens on 18570
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import math
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
@@ -104,25 +107,101 @@ def instance_ports(instance: int) -> list[tuple[str, int, int]]:
     ]
 
 
-def free_instance_base(count: int) -> int:
-    """The first i such that PX4 instances i..i+count-1 find all their ports free."""
+def _busy_ports(base: int, count: int) -> list[str]:
+    return [
+        f"{what} {'tcp' if kind == socket.SOCK_STREAM else 'udp'} {port}"
+        for i in range(base, base + count)
+        for what, kind, port in instance_ports(i)
+        if not _port_free(kind, port)
+    ]
+
+
+def _check_count(count: int) -> None:
     if not 1 <= count <= MAX_INSTANCES:
         raise Px4Error(f"1..{MAX_INSTANCES} PX4 instances run side by side, not {count}")
+
+
+def free_instance_base(count: int) -> int:
+    """The first i such that PX4 instances i..i+count-1 find all their ports free (a probe:
+    ``reserve_instances`` also keeps the slots from another process starting at once)."""
+    _check_count(count)
     busy: list[str] = []
     for base in range(0, MAX_INSTANCES - count + 1):
-        taken = [
-            f"{what} {'tcp' if kind == socket.SOCK_STREAM else 'udp'} {port}"
-            for i in range(base, base + count)
-            for what, kind, port in instance_ports(i)
-            if not _port_free(kind, port)
-        ]
+        taken = _busy_ports(base, count)
         if not taken:
             return base
         busy.append(taken[0])
-    raise Px4Error(
+    raise _no_slots(count, busy)
+
+
+def _no_slots(count: int, busy: list[str]) -> Px4Error:
+    return Px4Error(
         f"no {count} PX4 instance slot(s) with free ports among 0..{MAX_INSTANCES - 1} "
         f"(in use: {', '.join(busy[:3])}, ...): stop other PX4 SITL or sim_link runs"
     )
+
+
+def _slot_lock_path(instance: int) -> Path:
+    return Path(tempfile.gettempdir()) / f"loadlift-px4-slot-{instance}.lock"
+
+
+class InstanceSlots:
+    """PX4 instances ``base`` .. ``base + count - 1``, held by this process until ``release``.
+
+    Their ports stay free until PX4 binds them, seconds after the start, so two runs choosing
+    at once would both see slot 0 free; each slot's lock file (flock, released by the kernel
+    when this process ends however it ends) keeps a second run off it meanwhile."""
+
+    def __init__(self, base: int, locks: list[IO[bytes]]) -> None:
+        self.base = base
+        self.count = len(locks)
+        self._locks = locks
+
+    def release(self) -> None:
+        for lock in self._locks:
+            lock.close()  # closing the file drops its flock
+        self._locks = []
+
+    def __enter__(self) -> InstanceSlots:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.release()
+
+
+def _lock_slot(instance: int) -> IO[bytes] | None:
+    # Read-only: flock needs no write access, so another user's lock file still locks.
+    fd = os.open(_slot_lock_path(instance), os.O_RDONLY | os.O_CREAT, 0o644)
+    lock = os.fdopen(fd, "rb")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        return None
+    return lock
+
+
+def reserve_instances(count: int) -> InstanceSlots:
+    """The first ``count`` consecutive PX4 instance slots that no other run holds and whose
+    ports are free, held until released (``with reserve_instances(n) as slots: ...``)."""
+    _check_count(count)
+    busy: list[str] = []
+    for base in range(0, MAX_INSTANCES - count + 1):
+        locks: list[IO[bytes]] = []
+        for instance in range(base, base + count):
+            lock = _lock_slot(instance)
+            if lock is None:
+                busy.append(f"instance {instance} (held by another loadlift run)")
+                break
+            locks.append(lock)
+        else:
+            taken = _busy_ports(base, count)
+            if not taken:
+                return InstanceSlots(base, locks)
+            busy.append(taken[0])
+        for lock in locks:
+            lock.close()
+    raise _no_slots(count, busy)
 
 
 @dataclass
@@ -359,7 +438,8 @@ def px4_on_the_plant(
     local frame on the plant's arena frame; everything ends on leaving the block."""
     from sim_link.mavlink_endpoint import Home
 
-    base = free_instance_base(vehicles)
+    slots = reserve_instances(vehicles)
+    base = slots.base
     logs.mkdir(parents=True, exist_ok=True)
     log_path = logs / "sim_link.log"
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
@@ -424,3 +504,4 @@ def px4_on_the_plant(
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(plant.pid, signal.SIGKILL)
             plant.wait()
+        slots.release()

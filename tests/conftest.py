@@ -1,10 +1,9 @@
 """Suite-wide test configuration.
 
-Tests that start real PX4 SITL (``tests/integration/test_px4_*.py``) use PX4's FIXED ports
-(UDP 14540+i, TCP 4560+i), so no two of them may run at once. Each is put in the xdist group
-``px4`` here (or may mark itself ``@pytest.mark.xdist_group("px4")``): with pytest-xdist's
-``--dist loadgroup`` a group runs in one worker, one test after another. Every other test
-picks free ports (``tests.helpers``) and may run beside any test.
+Tests that start real PX4 SITL (``tests/integration/test_px4_*.py``) may run side by side:
+each run reserves its PX4 instance slots (``px4_sitl.reserve_instances``: their ports follow
+from the instance number, UDP 14540+i, TCP 4560+i, and a lock file per slot keeps two runs
+starting at once apart). Every other test picks free ports (``tests.helpers``).
 
 Tests marked ``alone`` hold a real-time flight to a tolerance that another worker's load on
 this 2-core machine can break (a vehicle process descheduled for tens of milliseconds holds
@@ -12,14 +11,24 @@ its last setpoint, and the load swings): under xdist they go in the group ``alon
 runs while the other workers wait between their tests (a lock shared by the workers:
 ``_SuiteLock``). They are handed out first, so that block is the run's first minutes and no
 other worker holds a fixture's processes through it. Without xdist nothing runs beside them.
+
+Tests marked ``untimed`` (whole modules: planners, physics, parsers; nothing they assert
+depends on how fast they run) take no part in that lock: under xdist they run at the idle CPU
+priority (Linux SCHED_IDLE, every thread of the worker, so the processes they start too), and
+the kernel gives them only the CPU time the other tests leave unused. They are handed out
+right after the alone block, so the workers that would wait through it run them instead; a
+worker returns to normal priority for its next test. Where the priority cannot be restored
+(no root, RLIMIT_NICE under 20) they are ordinary tests.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import signal
 import tempfile
+import threading
 from collections.abc import Generator
 from pathlib import Path
 from typing import IO
@@ -28,8 +37,8 @@ import pytest
 
 from tests.helpers import reserve_launcher_ports
 
-PX4_GROUP = "px4"
 ALONE_GROUP = "alone"
+UNTIMED = "untimed"
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -45,23 +54,23 @@ def pytest_configure(config: pytest.Config) -> None:
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("alone") is not None:
-            # One group: the alone tests run back to back, so the others wait only once. An
-            # alone test that starts PX4 needs no px4 group: nothing runs beside it.
+            # One group: the alone tests run back to back, so the others wait only once.
             item.add_marker(pytest.mark.xdist_group(ALONE_GROUP))
-        elif item.path.name.startswith("test_px4_"):
-            item.add_marker(pytest.mark.xdist_group(PX4_GROUP))
 
-    # xdist hands out work in this order. The alone block first, while no other worker holds
-    # a fixture's processes (a module's sim_link, its vehicles) that would share the cores
-    # with it; then the px4 group, the longest chain of tests that must run one after
-    # another; then the other multi-process flights (10-40 s each), and last the short tests,
-    # which fill the workers' ends evenly. Each keeps its order within.
+    # xdist hands out work in this order (--no-loadscope-reorder keeps it). The alone block
+    # first, while no other worker holds a fixture's processes (a module's sim_link, its
+    # vehicles) that would share the cores with it; the untimed tests beside it; then the
+    # real-PX4 flights (the longest, 20-50 s each); then the other multi-process flights
+    # (10-40 s), and last the short tests, which fill the workers' ends evenly. Each keeps
+    # its order within.
     def rank(item: pytest.Item) -> int:
         if item.get_closest_marker("alone") is not None:
             return 0
-        if item.path.name.startswith("test_px4_"):
+        if _untimed(item):
             return 1
-        return 2 if item.get_closest_marker("integration") is not None else 3
+        if item.path.name.startswith("test_px4_"):
+            return 2
+        return 3 if item.get_closest_marker("integration") is not None else 4
 
     items.sort(key=rank)
 
@@ -117,13 +126,60 @@ def _alone(item: pytest.Item | None) -> bool:
     return item is not None and item.get_closest_marker("alone") is not None
 
 
+def _untimed(item: pytest.Item) -> bool:
+    return item.get_closest_marker(UNTIMED) is not None
+
+
+def _set_policy(policy: int) -> None:
+    """Every thread of this process (the policy is per thread; a thread or process inherits
+    its creator's): the test's own, Zenoh's and the numba or BLAS pools alike."""
+    for task in os.listdir("/proc/self/task"):
+        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+            os.sched_setscheduler(int(task), policy, os.sched_param(0))
+
+
+def _idle_priority_can_be_restored() -> bool:
+    """Leaving SCHED_IDLE needs CAP_SYS_NICE or RLIMIT_NICE >= 20 (sched(7)); tried in a
+    thread of its own so that a refusal leaves no other thread idle."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return False
+    restored: list[bool] = []
+
+    def attempt() -> None:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            restored.append(True)
+        except PermissionError:
+            restored.append(False)
+
+    thread = threading.Thread(target=attempt)
+    thread.start()
+    thread.join()
+    return restored == [True]
+
+
+_idle_priority = _worker and _idle_priority_can_be_restored()
+_idle_now = False
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(
     item: pytest.Item, nextitem: pytest.Item | None
 ) -> Generator[None, None, None]:
+    global _idle_now
     if _lock is None:  # not under xdist
         yield
         return
+    if _idle_priority and _untimed(item):
+        if not _idle_now:
+            _set_policy(os.SCHED_IDLE)
+            _idle_now = True
+        yield
+        return
+    if _idle_now:
+        _set_policy(os.SCHED_OTHER)
+        _idle_now = False
     _lock.acquire(exclusive=_alone(item))
     try:
         yield

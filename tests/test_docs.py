@@ -16,6 +16,8 @@ import pytest
 from groundstation.cli import build_parser
 from groundstation.mission import MissionError, parse_mission, resolve_mission_path
 
+pytestmark = pytest.mark.untimed
+
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS_PAGE = ROOT / "docs" / "commands.md"
 README_LIMIT_LINES = 200

@@ -24,6 +24,8 @@ from vehicle.interface import (
     VehicleMode,
 )
 
+pytestmark = pytest.mark.untimed
+
 BASE = """name = "c"
 [trajectory]
 waypoints_ned_m = [[1.0, 0.0, 0.0]]

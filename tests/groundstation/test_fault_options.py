@@ -6,6 +6,8 @@ import pytest
 
 from groundstation.launcher import SitlConfig, run_sitl
 
+pytestmark = pytest.mark.untimed
+
 
 @pytest.mark.parametrize(
     ("spec", "names"),

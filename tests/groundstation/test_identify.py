@@ -32,6 +32,8 @@ from groundstation.planning.identify import (
 from groundstation.planning.swing import TrackingModel
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
 
+pytestmark = pytest.mark.untimed
+
 STAND_IN = TrackingModel.from_plant(hummingbird, REFERENCE_SLUNG_LOAD)
 HOVER = (0.0, 0.0, -1.5)
 

@@ -26,6 +26,8 @@ from groundstation.mission import MissionError, load_mission
 from groundstation.runner import plan
 from tests.helpers import fully_sampled
 
+pytestmark = pytest.mark.untimed
+
 CENTER = (0.0, 0.0, -0.9)  # the load under the vehicle hovering at 1.5 m on 0.6 m
 
 

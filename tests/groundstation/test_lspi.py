@@ -12,6 +12,8 @@ from numpy.polynomial import chebyshev
 
 from groundstation.learning.lspi import LSPI, EpsilonDecay, QuadraticBasis
 
+pytestmark = pytest.mark.untimed
+
 # Scalar discounted LQ problem: x' = a x + b u, r = -(q x^2 + rho u^2).
 A, B, Q, RHO, GAMMA = 0.6, 0.5, 1.0, 0.1, 0.9
 

@@ -10,6 +10,8 @@ import pytest
 
 from groundstation.learning.lspi import LSPI, QuadraticBasis
 
+pytestmark = pytest.mark.untimed
+
 SCALES = (0.5, 2.0, 1.0)
 
 

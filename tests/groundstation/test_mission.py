@@ -10,6 +10,8 @@ import pytest
 from groundstation.mission import MissionError, load_mission, shipped_missions
 from groundstation.planning.cubic import cubic_chain
 
+pytestmark = pytest.mark.untimed
+
 
 def test_shipped_missions_load() -> None:
     assert {"default", "square"} <= set(shipped_missions())

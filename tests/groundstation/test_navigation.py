@@ -34,6 +34,8 @@ from groundstation.planning.navigation import (
 )
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
 
+pytestmark = pytest.mark.untimed
+
 UNIT = Box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
 
 

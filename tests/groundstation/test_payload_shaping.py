@@ -22,6 +22,8 @@ from groundstation.planning.payload_shaping import (
 from groundstation.planning.swing import SwingFreeProblem
 from groundstation.runner import ring_consensus, shared_payload_plant
 
+pytestmark = pytest.mark.untimed
+
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_every_shape_is_rest_to_rest(seed: int) -> None:

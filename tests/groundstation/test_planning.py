@@ -26,6 +26,8 @@ from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
 from tests.helpers import fully_sampled
 from vehicle.interface import PolynomialTrajectory, SampledTrajectory
 
+pytestmark = pytest.mark.untimed
+
 G = 9.80665
 
 

@@ -14,6 +14,8 @@ import pytest
 from groundstation.analysis.psd import LoadAngleLog, load_angle_power, read_log, write_log
 from groundstation.planning.cli_plan import add_analyze_parser, add_plan_parser
 
+pytestmark = pytest.mark.untimed
+
 
 def run(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="loadlift")

@@ -35,6 +35,8 @@ from sim_link.autopilot.vehicle_sim import trajectory_setpoints
 from sim_link.physics.params import REFERENCE_SLUNG_LOAD, hummingbird
 from vehicle.interface import Trajectory
 
+pytestmark = pytest.mark.untimed
+
 PROBLEM = SwingFreeProblem.reference_maneuver()
 
 

@@ -83,18 +83,51 @@ def test_find_px4_dir_accepts_a_build_layout(tmp_path: Path) -> None:
 
 
 def test_instance_slots_skip_busy_ports() -> None:
-    base = px4_sitl.free_instance_base(2)
-    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        holder.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + base))
-        moved = px4_sitl.free_instance_base(2)
-        assert moved > base
-        ports = [port for i in range(moved, moved + 2) for _, _, port in px4_sitl.instance_ports(i)]
-        assert px4_sitl.OFFBOARD_PORT_BASE + base not in ports
-    finally:
-        holder.close()
+    # The port is bound inside this test's own reservation: no other run's PX4 is on it.
+    with px4_sitl.reserve_instances(2) as ours:
+        base = ours.base
+        holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            holder.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + base))
+            moved = px4_sitl.free_instance_base(2)
+            assert moved > base
+            ports = [p for i in range(moved, moved + 2) for _, _, p in px4_sitl.instance_ports(i)]
+            assert px4_sitl.OFFBOARD_PORT_BASE + base not in ports
+        finally:
+            holder.close()
     with pytest.raises(px4_sitl.Px4Error, match="not 11"):
         px4_sitl.free_instance_base(11)
+
+
+def test_slots_held_by_another_process_are_skipped_until_it_ends() -> None:
+    """Two runs choosing at once: PX4 binds its ports seconds after the start, so only the
+    slot locks keep the second run off the first one's instances."""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from groundstation import px4_sitl; "
+            "slots = px4_sitl.reserve_instances(2); print(slots.base, flush=True); "
+            "sys.stdin.read()",
+        ],
+        cwd=px4_sitl.REPO_ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdin is not None
+        held = int(holder.stdout.readline())
+        assert px4_sitl.free_instance_base(2) <= held  # its ports are still free
+        with px4_sitl.reserve_instances(2) as ours:
+            assert {ours.base, ours.base + 1}.isdisjoint({held, held + 1})
+            with pytest.raises(px4_sitl.Px4Error, match="held by another loadlift run"):
+                px4_sitl.reserve_instances(px4_sitl.MAX_INSTANCES)
+    finally:
+        if holder.stdin is not None:
+            holder.stdin.close()
+        holder.wait(timeout=10)
+    assert holder.returncode == 0
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,8 @@ from groundstation.planning.cubic import cubic_chain
 from groundstation.runner import check_limits, clock_rate, summarize
 from vehicle.interface import Limits, Status, Telemetry, VehicleMode
 
+pytestmark = pytest.mark.untimed
+
 
 def test_a_plan_over_the_mission_limits_is_refused_before_take_off() -> None:
     start = np.array([0.0, 0.0, -1.5])

@@ -162,8 +162,10 @@ def test_the_default_mission_flown_by_real_px4_with_the_slung_load(tmp_path: Pat
     before = loadlift_processes()
     # PX4 instance slot taken by someone else: the run moves to the next one, and the load
     # (sent under that instance's system id) must still reach the vehicle process.
+    # (Bound while this test holds the slot, so no other run's PX4 is starting on it.)
     held = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    held.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + px4_sitl.free_instance_base(1)))
+    with px4_sitl.reserve_instances(1) as taken:
+        held.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + taken.base))
     try:
         result = _sitl_on_px4(tmp_path)
     finally:

@@ -24,6 +24,8 @@ from sim_link.autopilot.lead_lag import LeadLagGains
 from sim_link.physics import REFERENCE_SLUNG_LOAD, hummingbird
 from sim_link.physics import dynamics as dyn
 
+pytestmark = pytest.mark.untimed
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -19,6 +19,8 @@ from sim_link.autopilot.px4 import (
 from sim_link.autopilot.vehicle_sim import SimulatedVehicle
 from sim_link.physics import REFERENCE_SLUNG_LOAD, hummingbird
 
+pytestmark = pytest.mark.untimed
+
 TICK_S = 0.004
 
 

@@ -14,6 +14,8 @@ from sim_link.physics import REFERENCE_SLUNG_LOAD, FixedLoad, hummingbird
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import Load
 
+pytestmark = pytest.mark.untimed
+
 
 def hovering(load: Load | None = REFERENCE_SLUNG_LOAD) -> SimulatedVehicle:
     vehicle = SimulatedVehicle(hummingbird, load)

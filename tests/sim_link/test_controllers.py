@@ -29,6 +29,8 @@ from sim_link.physics.params import Load
 from sim_link.world import WorldConfig
 from tests.helpers import free_udp_port_block
 
+pytestmark = pytest.mark.untimed
+
 KINDS = [k.value for k in ControllerKind]
 
 

@@ -16,6 +16,8 @@ from sim_link.physics import REFERENCE_SLUNG_LOAD, hummingbird
 from sim_link.physics import dynamics as dyn
 from sim_link.physics.plant import Plant
 
+pytestmark = pytest.mark.untimed
+
 
 def test_spec_grammar_parses_every_kind() -> None:
     link = parse_fault("link:vehicle=1,loss=20,latency_ms=50,jitter_ms=10@t=2")

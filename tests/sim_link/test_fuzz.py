@@ -13,6 +13,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim_link.fuzz import EndpointFuzzer
 
+pytestmark = pytest.mark.untimed
+
 
 @pytest.fixture
 def fuzzer():

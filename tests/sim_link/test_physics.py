@@ -32,6 +32,8 @@ from sim_link.physics import dynamics as dyn
 from sim_link.physics.params import combine_rigid_body
 from tests.sim_link import reference_multibody as ref
 
+pytestmark = pytest.mark.untimed
+
 G = GRAVITY_M_S2
 DT = 1e-3
 E_Z = np.array([0.0, 0.0, 1.0])

@@ -10,6 +10,8 @@ import pytest
 
 from sim_link.mavlink_endpoint import Home
 
+pytestmark = pytest.mark.untimed
+
 R = 6_371_000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH
 HOME = Home(47.397742, 8.545594, 488.0)
 

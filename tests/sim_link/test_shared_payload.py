@@ -19,6 +19,8 @@ from sim_link.physics.params import GRAVITY_M_S2, SlungLoad, hummingbird
 from sim_link.physics.shared_payload import SharedPayload, ring_positions_ned_m
 from sim_link.world import WorldConfig
 
+pytestmark = pytest.mark.untimed
+
 PAYLOAD = SharedPayload(mass_kg=0.2, cable_length_m=1.2)
 
 

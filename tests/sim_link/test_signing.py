@@ -16,6 +16,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim_link.signing import SignatureCheck, Verdict, load_signing_key, signing_timestamp
 from vehicle.mavlink_signing import SigningRelay
 
+pytestmark = pytest.mark.untimed
+
 KEY = secrets.token_bytes(32)
 
 

@@ -11,6 +11,8 @@ import pytest
 
 from vehicle.autopilot_clock import WALL_MAPPING, AutopilotClock, ClockMapping, TrajectoryClock
 
+pytestmark = pytest.mark.untimed
+
 PERIOD_S = 0.2  # the vehicle's TIMESYNC probe period
 
 

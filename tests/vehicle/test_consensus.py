@@ -26,6 +26,8 @@ from vehicle.interface import (
     VehicleMode,
 )
 
+pytestmark = pytest.mark.untimed
+
 GAINS = ConsensusGains(2.4, 1.2, 1.0)
 
 

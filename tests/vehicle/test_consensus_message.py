@@ -24,6 +24,8 @@ from vehicle.interface import (
     VehicleMode,
 )
 
+pytestmark = pytest.mark.untimed
+
 
 def _trajectory() -> SampledTrajectory:
     t = np.linspace(0.0, 3.0, 31)

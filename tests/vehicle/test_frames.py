@@ -17,6 +17,8 @@ from vehicle.frames import (
     ned_from_geodetic,
 )
 
+pytestmark = pytest.mark.untimed
+
 ZURICH = Geodetic(47.397742, 8.545594, 488.0)  # PX4's default home
 
 

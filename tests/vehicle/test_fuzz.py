@@ -3,7 +3,11 @@ trajectory validator and the setpoint path, with hostile input from hypothesis."
 
 from __future__ import annotations
 
+import pytest
+
 from vehicle.fuzz import DECODERS, Fuzzer
+
+pytestmark = pytest.mark.untimed
 
 
 def test_decoders_validator_and_setpoint_path_survive_hostile_input() -> None:

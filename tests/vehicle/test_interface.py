@@ -46,6 +46,8 @@ from vehicle.interface import (
     trajectory_from_json,
 )
 
+pytestmark = pytest.mark.untimed
+
 PROPERTY = settings(
     max_examples=200, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
 )

@@ -8,6 +8,8 @@ import pytest
 
 from vehicle.link_latency import LinkLatency
 
+pytestmark = pytest.mark.untimed
+
 MS = 1_000_000  # ns
 
 

@@ -24,6 +24,8 @@ from vehicle.interface import (
 )
 from vehicle.offset_stream import FIRST_OFFSET_GRACE_S, OffsetStream
 
+pytestmark = pytest.mark.untimed
+
 ANCHOR = np.array([1.0, -2.0, -1.5])
 
 

@@ -24,6 +24,8 @@ from vehicle.safety import (
     validate_trajectory,
 )
 
+pytestmark = pytest.mark.untimed
+
 PROPERTY = settings(
     max_examples=200, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
 )
