@@ -119,11 +119,14 @@ def _open_sink(config: StationConfig, console: Console) -> Any:
 
     if config.record_path is not None:
         config.record_path.parent.mkdir(parents=True, exist_ok=True)
+    plant = config.mission.plant
+    on_cable = plant.load in ("slung", "shared")  # a load that swings: angles to plot
     sink = RerunSink(
         recording_path=config.record_path,
         viewer=ViewerMode(config.viewer),
         vehicle_ids=[v.id for v in config.mission.vehicles],
-        cable_length_m=config.mission.plant.cable_length_m,
+        cable_length_m=plant.cable_length_m if on_cable else None,
+        suspended_load=on_cable,
         consensus=config.mission.consensus is not None,
     )
     if getattr(sink, "url", None):

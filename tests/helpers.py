@@ -229,6 +229,19 @@ def process_group_members(pgid: int) -> list[int]:
     return members
 
 
+def processes_with(text: str) -> list[int]:
+    """Pids of the processes whose command line contains ``text`` (arguments joined by spaces)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text.encode() in (entry / "cmdline").read_bytes().replace(b"\0", b" "):
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
 class ChildProcess:
     """``args`` as an OS process in its own session, its stderr (and stdout, unless
     ``stdout=False``) collected line by line."""

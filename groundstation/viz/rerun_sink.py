@@ -27,6 +27,13 @@ right-handed, z-down frame), so the viewer shows -z (up) as up:
                                ``latency_ms`` (arrival minus sample time), and for consensus
                                followers ``sync_error_m`` (|p_i - (p_leader + d_i)|).
 
+Layout (the blueprint, declared in code): the 3D world on the left, its camera outside the
+mission's volume (plans, obstacles, the vehicles' first positions, plus a margin) looking at all
+of it; the time series on the right, for the declared vehicles, with the load-angle panel only
+for a suspended load and the sync-error panel only with consensus followers; the selection
+panel collapsed. When the volume grows (obstacles and first positions at the start, the plans
+just before the move) the blueprint is sent again, so the camera frames it anew.
+
 Time: every temporal row sits on the timestamp timeline ``sample_time``, the vehicle's own
 ``sample_unix_s``; the arrival time only enters ``latency_ms``. Missing data (no load, no
 setpoint, NaN) is logged as an empty batch, so the view shows a gap, not a stale value.
@@ -50,6 +57,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import enum
+import itertools
 import logging
 import math
 import os
@@ -93,9 +101,35 @@ FLOWN_MAX_POINTS = 2000
 FLOWN_PERIOD_S = 0.5
 PLOT_WINDOW_S = 30.0
 
+# The 3D view's camera frames the mission's volume from outside: the planned paths, the
+# obstacles and the vehicles' first positions (on the ground, so the hanging loads are in too),
+# grown by a margin for the airframes around their paths. It looks from the south-south-west
+# (bearing 200 deg), 50 deg above the horizon, down into lanes between walls, from just far
+# enough that the volume fits a 50 deg cone (Rerun's eye is about 55 deg vertically).
+_VIEW_MARGIN_M = 0.4
+_MIN_FRAMED_HALF_SIZE_M = 1.0  # one vehicle on the ground still shows its surroundings
+_EYE_BEARING_RAD = math.radians(200.0)
+_EYE_ELEVATION_RAD = math.radians(50.0)
+_EYE_FIT_HALF_ANGLE_RAD = math.radians(25.0)
+_UP_NED = (0.0, 0.0, -1.0)
+# The camera moves again only when the volume outgrows the framed one by more than this.
+_REFRAME_SLACK_M = 0.25
+_Box = tuple[np.ndarray, np.ndarray]  # an axis-aligned box: (min, max) corners, NED [m]
+
 _FLUSH_TIMEOUT_S = 2.0
 _START_TIMEOUT_S = 10.0
-_BODY_HALF_SIZES_M = (0.17, 0.17, 0.03)  # the reference airframe's arm length, flat
+_ARM_M = 0.17  # the reference airframe's arm: the scene's sizes are in proportion to it
+_BODY_HALF_SIZES_M = (_ARM_M, _ARM_M, 0.03)
+# Sizes in metres, not UI points, so lines thin out with distance as the airframe does. Next
+# to the 0.34 m body: the plan a pale band 2 cm wide, the flown path a 1.2 cm line on it (both
+# show where they coincide), the load's path 0.8 cm, the cable 0.8 cm, the load an 8 cm sphere.
+# With the mission framed a path is a pixel or two wide, beside a vehicle a few pixels.
+_AXES_LENGTH_M = 1.75 * _ARM_M
+_LOAD_RADIUS_M = 0.04
+_CABLE_RADIUS_M = 0.004
+_PLAN_RADIUS_M = 0.01
+_FLOWN_RADIUS_M = 0.006
+_LOAD_PATH_RADIUS_M = 0.004
 _PALETTE = (
     (31, 119, 180),
     (255, 127, 14),
@@ -152,6 +186,7 @@ class _Vehicle:
     vehicle_id: int
     rows: list[tuple[float, ...]] = field(default_factory=list)
     scene_logged: bool = False
+    position_framed: bool = False  # its first position is in the mission volume
     flown: deque[list[float]] = field(default_factory=lambda: deque(maxlen=FLOWN_MAX_POINTS))
     swept: deque[list[float]] = field(default_factory=lambda: deque(maxlen=FLOWN_MAX_POINTS))
     flown_dirty: bool = False
@@ -171,6 +206,7 @@ class _Channel:
     period_s: float
     vehicles: dict[int, _Vehicle] = field(default_factory=dict)
     blueprint_ids: list[int] = field(default_factory=list)
+    layout_stale: bool = False  # the next drain sends the blueprint again
     due_s: float = 0.0  # monotonic time of the next drain
 
 
@@ -196,6 +232,7 @@ class RerunSink:
         viewer: ViewerMode,
         vehicle_ids: Sequence[int],
         cable_length_m: float | None = None,
+        suspended_load: bool = True,
         consensus: bool = False,
         web_port: int | None = None,
         grpc_port: int | None = None,
@@ -204,8 +241,10 @@ class RerunSink:
         """``grpc_port``: SPAWN, the viewer's port (default 9876; a viewer already running there
         is reused); SERVE, this process's gRPC server (default: a free port). ``web_port``:
         SERVE, the web viewer (default 9090 if free, else a free port). ``cable_length_m`` places
-        the load from its angles when a sample has angles but no load position. ``consensus``:
-        the mission has followers, so the viewer gets their sync-error panel."""
+        the load from its angles when a sample has angles but no load position.
+        ``suspended_load``: the vehicles carry a load on a cable, so the viewer gets the
+        load-angle panel. ``consensus``: the mission has followers, so the viewer gets their
+        sync-error panel."""
         viewer = ViewerMode(viewer)
         if cable_length_m is not None and not (
             math.isfinite(cable_length_m) and cable_length_m > 0.0
@@ -225,10 +264,13 @@ class RerunSink:
         self.grpc_url = None
         self.recording_path = Path(recording_path) if recording_path is not None else None
         self._consensus = consensus
+        self._suspended_load = suspended_load
         self.viewer = viewer
         self._cable_length_m = cable_length_m
         self._lock = threading.Lock()  # guards buffers and counters (held for microseconds)
         self._send_lock = threading.Lock()  # serialises drains: one batch at a time into Rerun
+        self._volume: _Box | None = None  # the mission volume seen so far
+        self._framed: _Box | None = None  # the volume the last blueprint's camera frames
         self._warned: set[str] = set()
         self._closed = False
         self._stop = threading.Event()
@@ -262,8 +304,7 @@ class RerunSink:
 
         for channel in self._channels:
             channel.blueprint_ids = list(ids)
-            blueprint = _blueprint(ids, self._consensus)
-            channel.stream.send_blueprint(blueprint, make_active=True, make_default=True)
+            self._send_blueprint(channel)
             channel.stream.log(WORLD, rr.ViewCoordinates.FRD, static=True)
             for vehicle_id in ids:
                 vehicle = channel.vehicles[vehicle_id] = _Vehicle(vehicle_id)
@@ -293,6 +334,8 @@ class RerunSink:
         )
         for channel in self._channels:
             channel.stream.log(OBSTACLES, obstacles, static=True)
+        if len(boxes):
+            self._frame(np.concatenate([mins, maxs]))
 
     def log_plan(self, vehicle_id: int, positions_ned_m: np.ndarray) -> None:
         """The planned path (N x 3, NED) -> ``world/vehicle{id}/plan`` (static; a new plan
@@ -305,7 +348,7 @@ class RerunSink:
             raise ValueError("positions_ned_m must be finite")
         if self._closed:
             return
-        strip = rr.LineStrips3D([points], colors=[_shade(vehicle_id, 0.5)], radii=[0.008])
+        strip = rr.LineStrips3D([points], colors=[_shade(vehicle_id, 0.5)], radii=[_PLAN_RADIUS_M])
         for channel in self._channels:
             with self._lock:
                 channel.vehicles.setdefault(vehicle_id, _Vehicle(vehicle_id))
@@ -315,6 +358,7 @@ class RerunSink:
                 rr.CoordinateFrame(WORLD_FRAME),
                 static=True,
             )
+        self._frame(points)
 
     def log_sync_error(
         self, vehicle_id: int, sample_unix_s: np.ndarray, sync_error_m: np.ndarray
@@ -455,14 +499,28 @@ class RerunSink:
                     if not vehicle.scene_logged:
                         self._log_vehicle_scene(channel, vehicle)
                     if rows:
-                        self._send_batch(
-                            channel.stream, vehicle, np.asarray(rows, dtype=np.float64)
-                        )
+                        batch = np.asarray(rows, dtype=np.float64)
+                        if not vehicle.position_framed:
+                            vehicle.position_framed = True
+                            self._frame(batch[:1, 1:4])  # where the vehicle starts
+                        self._send_batch(channel.stream, vehicle, batch)
                     self._send_flown(channel.stream, vehicle, final=final)
                 except Exception as error:  # never let one bad batch stop the live view
                     with self._lock:
                         self._counts["send_errors"] += 1
                     self._warn_once("send", f"Rerun sink failed to send a batch: {error!r}")
+            for channel in channels:
+                with self._lock:
+                    stale, channel.layout_stale = channel.layout_stale, False
+                if stale:
+                    try:
+                        self._send_blueprint(channel)
+                    except Exception as error:
+                        with self._lock:
+                            self._counts["send_errors"] += 1
+                        self._warn_once(
+                            "layout", f"Rerun sink failed to send the layout: {error!r}"
+                        )
             with self._lock:
                 self._send_s += time.perf_counter() - started
                 self._counts["batches"] += sum(1 for _, _, rows in work if rows)
@@ -601,29 +659,33 @@ class RerunSink:
         base = vehicle_path(vehicle_id)
         color = _PALETTE[(vehicle_id - 1) % len(_PALETTE)]
         stream = channel.stream
-        stream.log(base, rr.TransformAxes3D(0.3), static=True)
+        stream.log(base, rr.TransformAxes3D(_AXES_LENGTH_M), static=True)
         body = rr.Boxes3D(
             half_sizes=[_BODY_HALF_SIZES_M], colors=[color], labels=[f"vehicle{vehicle_id}"]
         )
         stream.log(f"{base}/body", body, static=True)
         stream.log(
-            f"{base}/load", rr.Points3D.from_fields(radii=[0.04], colors=[color]), static=True
+            f"{base}/load",
+            rr.Points3D.from_fields(radii=[_LOAD_RADIUS_M], colors=[color]),
+            static=True,
         )
         stream.log(
             f"{base}/cable",
-            rr.LineStrips3D.from_fields(radii=[0.005], colors=[(200, 200, 200)]),
+            rr.LineStrips3D.from_fields(radii=[_CABLE_RADIUS_M], colors=[(200, 200, 200)]),
             static=True,
         )
         stream.log(
             f"{base}/flown",
             rr.CoordinateFrame(WORLD_FRAME),
-            rr.LineStrips3D.from_fields(radii=[0.01], colors=[color]),
+            rr.LineStrips3D.from_fields(radii=[_FLOWN_RADIUS_M], colors=[color]),
             static=True,
         )
         stream.log(
             f"{base}/load_path",
             rr.CoordinateFrame(WORLD_FRAME),
-            rr.LineStrips3D.from_fields(radii=[0.006], colors=[_shade(vehicle_id, 0.6)]),
+            rr.LineStrips3D.from_fields(
+                radii=[_LOAD_PATH_RADIUS_M], colors=[_shade(vehicle_id, 0.6)]
+            ),
             static=True,
         )
         plots = plots_path(vehicle_id)
@@ -636,9 +698,35 @@ class RerunSink:
             )
         vehicle.scene_logged = True
         if vehicle_id not in channel.blueprint_ids:
-            channel.blueprint_ids = sorted([*channel.blueprint_ids, vehicle_id])
-            blueprint = _blueprint(channel.blueprint_ids, self._consensus)
-            stream.send_blueprint(blueprint, make_active=True)
+            with self._lock:
+                channel.blueprint_ids = sorted([*channel.blueprint_ids, vehicle_id])
+                channel.layout_stale = True
+
+    # --- the layout -----------------------------------------------------------------------
+
+    def _frame(self, points_ned_m: np.ndarray) -> None:
+        """Add points to the mission volume. When it outgrows the volume the camera frames,
+        each channel's next drain sends the blueprint again, its camera framing all of it; one
+        drain gathers what arrives together (obstacles and first positions at the start, every
+        vehicle's plan before the move) into one new layout."""
+        with self._lock:
+            self._volume = _grown(self._volume, points_ned_m)
+            if self._framed is not None and _within(self._volume, self._framed, _REFRAME_SLACK_M):
+                return
+            self._framed = self._volume
+            for channel in self._channels:
+                channel.layout_stale = True
+
+    def _send_blueprint(self, channel: _Channel) -> None:
+        with self._lock:
+            vehicle_ids, framed = list(channel.blueprint_ids), self._framed
+        blueprint = _blueprint(
+            vehicle_ids,
+            consensus=self._consensus,
+            suspended_load=self._suspended_load,
+            framed=framed,
+        )
+        channel.stream.send_blueprint(blueprint, make_active=True, make_default=True)
 
     # --- viewers --------------------------------------------------------------------------
 
@@ -670,7 +758,7 @@ class RerunSink:
                 "spawn", f"the Rerun viewer is not listening on port {port}; recording continues"
             )
             return None
-        self.grpc_url = f"rerun+http://127.0.0.1:{port}/proxy"
+        self.grpc_url = f"rerun+http://127.0.0.1:{port}/relay"
         sink = rr.GrpcSink(self.grpc_url)
         stream.set_sinks(sink)
         return sink
@@ -690,7 +778,7 @@ class RerunSink:
         if not _wait_until(lambda: _accepts_connections(port), _START_TIMEOUT_S):
             self._warn_once("serve", f"the Rerun gRPC server did not start on port {port}")
             return None
-        self.grpc_url = f"rerun+http://127.0.0.1:{port}/proxy"
+        self.grpc_url = f"rerun+http://127.0.0.1:{port}/relay"
         self._start_web_viewer(self.grpc_url, web_port)
         return sink
 
@@ -797,9 +885,50 @@ def _shade(vehicle_id: int, toward_white: float) -> tuple[int, int, int]:
     return tuple(int(c + (255 - c) * toward_white) for c in (r, g, b))  # type: ignore[return-value]
 
 
-def _blueprint(vehicle_ids: Sequence[int], consensus: bool) -> rrb.Blueprint:
-    """3D world on the left; on the right the time series of every vehicle, last 30 s (the
-    consensus sync error only for a mission that has followers)."""
+def _grown(box: _Box | None, points_ned_m: np.ndarray) -> _Box:
+    """The smallest axis-aligned box holding ``box`` and the points (N x 3)."""
+    points = np.asarray(points_ned_m, dtype=np.float64).reshape(-1, 3)
+    low, high = points.min(axis=0), points.max(axis=0)
+    if box is None:
+        return low, high
+    return np.minimum(box[0], low), np.maximum(box[1], high)
+
+
+def _within(inner: _Box, outer: _Box, slack_m: float) -> bool:
+    return bool(np.all(inner[0] >= outer[0] - slack_m) and np.all(inner[1] <= outer[1] + slack_m))
+
+
+def _eye_controls(box: _Box) -> rrb.EyeControls3D:
+    """A camera outside the box (grown by the margin), looking at its centre from the
+    south-south-west and above, just far enough that every corner lies within the fit angle of
+    its line of sight."""
+    low, high = box[0] - _VIEW_MARGIN_M, box[1] + _VIEW_MARGIN_M
+    centre = (low + high) / 2.0
+    half_sizes = np.maximum((high - low) / 2.0, _MIN_FRAMED_HALF_SIZE_M)
+    towards_eye = np.array(
+        [
+            math.cos(_EYE_BEARING_RAD) * math.cos(_EYE_ELEVATION_RAD),
+            math.sin(_EYE_BEARING_RAD) * math.cos(_EYE_ELEVATION_RAD),
+            -math.sin(_EYE_ELEVATION_RAD),
+        ]
+    )
+    corners = half_sizes * np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+    nearer = corners @ towards_eye  # how much nearer the eye than the centre each corner is
+    across = np.linalg.norm(corners - np.outer(nearer, towards_eye), axis=1)
+    distance_m = float(np.max(across / math.tan(_EYE_FIT_HALF_ANGLE_RAD) + nearer))
+    return rrb.EyeControls3D(
+        position=centre + distance_m * towards_eye, look_target=centre, eye_up=_UP_NED
+    )
+
+
+def _blueprint(
+    vehicle_ids: Sequence[int], *, consensus: bool, suspended_load: bool, framed: _Box | None
+) -> rrb.Blueprint:
+    """3D world on the left, its camera framing ``framed`` (the mission volume; Rerun frames
+    what it has while that is unknown); on the right the time series of every vehicle, last
+    30 s. Panels only for what the mission has: load angles with a suspended load, the
+    consensus sync error with followers. The selection panel starts collapsed, leaving its
+    width to the views."""
     window = rrb.VisibleTimeRange(
         TIMELINE,
         start=rrb.TimeRangeBoundary.cursor_relative(seconds=-PLOT_WINDOW_S),
@@ -816,22 +945,25 @@ def _blueprint(vehicle_ids: Sequence[int], consensus: bool) -> rrb.Blueprint:
         series(f"{axis}: setpoint vs state [m]", f"position/{axis}_m", f"setpoint/{axis}_m")
         for axis in _AXES
     ]
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(origin=f"/{WORLD}", name="World (NED)"),
-            rrb.Vertical(
-                series("Load angles [deg]", "load_angle/**"),
-                series("Tracking error [m]", "tracking_error_m"),
-                rrb.Tabs(*per_axis, name="Setpoint vs state"),
-                series("Link latency [ms]", "latency_ms"),
-                *(
-                    [series("Consensus: sync error to leader + offset [m]", "sync_error_m")]
-                    if consensus
-                    else []
-                ),
-            ),
-            column_shares=[3, 2],
+    plots: list[rrb.Container | rrb.View] = [
+        *([series("Load angles [deg]", "load_angle/**")] if suspended_load else []),
+        series("Tracking error [m]", "tracking_error_m"),
+        rrb.Tabs(*per_axis, name="Setpoint vs state"),
+        series("Link latency [ms]", "latency_ms"),
+        *(
+            [series("Consensus: sync error to leader + offset [m]", "sync_error_m")]
+            if consensus
+            else []
         ),
+    ]
+    world = rrb.Spatial3DView(
+        origin=f"/{WORLD}",
+        name="World (NED)",
+        eye_controls=_eye_controls(framed) if framed is not None else None,
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(world, rrb.Vertical(*plots), column_shares=[3, 2]),
+        rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline=TIMELINE),
     )
 
@@ -920,13 +1052,15 @@ class RecordedView:
     kind: str  # Rerun's view class: "3D", "TimeSeries", ...
     origin: str  # e.g. "/world"
     contents: list[str]  # the view's entity queries
+    eye_position: list[float] | None = None  # a 3D view's camera, in the origin's frame
+    eye_look_target: list[float] | None = None
 
 
 @dataclass(frozen=True)
 class RecordingContents:
     application_id: str
     components: dict[tuple[str, str], RecordedComponent]
-    views: list[RecordedView]  # from every blueprint in the file, in the order found
+    views: list[RecordedView]  # from every blueprint in the file, in the order they were sent
 
     def entity_paths(self) -> set[str]:
         return {path for path, _ in self.components}
@@ -941,9 +1075,10 @@ def read_recording(path: Path | str, *, timeline: str = TIMELINE) -> RecordingCo
     if not stores:
         raise ValueError(f"{path}: no recording in the file")
     components = _read_components(reader.stream(store=stores[0]), timeline)
-    views = []
+    sent: list[tuple[int, RecordedView]] = []
     for store in reader.blueprints():
-        declared = _read_components(reader.stream(store=store), "blueprint")
+        # The file keeps no order between blueprints; their log time tells when each was sent.
+        declared = _read_components(reader.stream(store=store), "log_time")
 
         def last(entity: str, component: str, declared: dict = declared) -> list[Any]:
             found = declared.get((entity, component))
@@ -951,14 +1086,19 @@ def read_recording(path: Path | str, *, timeline: str = TIMELINE) -> RecordingCo
 
         for entity, component in declared:
             if component == "ViewBlueprint:class_identifier":
-                views.append(
-                    RecordedView(
-                        name=next(iter(last(entity, "ViewBlueprint:display_name")), ""),
-                        kind=next(iter(last(entity, component)), ""),
-                        origin=next(iter(last(entity, "ViewBlueprint:space_origin")), ""),
-                        contents=list(last(f"{entity}/ViewContents", "ViewContents:query")),
-                    )
+                eye = f"{entity}/EyeControls3D"
+                times = declared[(entity, component)].times_ns
+                sent_ns = int(times.min()) if times is not None and len(times) else 0
+                view = RecordedView(
+                    name=next(iter(last(entity, "ViewBlueprint:display_name")), ""),
+                    kind=next(iter(last(entity, component)), ""),
+                    origin=next(iter(last(entity, "ViewBlueprint:space_origin")), ""),
+                    contents=list(last(f"{entity}/ViewContents", "ViewContents:query")),
+                    eye_position=next(iter(last(eye, "EyeControls3D:position")), None),
+                    eye_look_target=next(iter(last(eye, "EyeControls3D:look_target")), None),
                 )
+                sent.append((sent_ns, view))
+    views = [view for _, view in sorted(sent, key=lambda pair: pair[0])]
     return RecordingContents(stores[0].application_id, components, views)
 
 

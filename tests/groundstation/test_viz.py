@@ -25,7 +25,7 @@ from groundstation.viz.rerun_sink import (
     read_recording,
     verify_recording,
 )
-from tests.helpers import free_tcp_port, tcp_accepts, wait_until
+from tests.helpers import free_tcp_port, processes_with, tcp_accepts, wait_until
 from vehicle.interface import Telemetry, VehicleMode
 
 T0_UNIX_S = 1_750_000_000.0
@@ -88,18 +88,6 @@ def plan(vehicle_id: int) -> np.ndarray:
 
 def to_ns(unix_s: float) -> int:
     return round(unix_s * 1e9)
-
-
-def processes_with(text: str) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if text.encode() in (entry / "cmdline").read_bytes().replace(b"\0", b" "):
-                    found.append(int(entry.name))
-            except OSError:
-                continue
-    return found
 
 
 def rows(contents: RecordingContents, entity: str, component: str) -> list:
@@ -180,6 +168,55 @@ def test_blueprint_declares_the_world_and_the_plots(
             assert f"+ /plots/vehicle{vid}/{suffix}" in views[name].contents
     # Panels only for what the mission has: this one has no followers.
     assert not [name for name in views if name.startswith("Consensus")], sorted(views)
+
+
+def test_the_3d_view_frames_the_mission_from_outside(
+    recorded: tuple[RecordingContents, dict],
+) -> None:
+    """The last blueprint's camera (it follows the volume as obstacles, first positions and
+    plans arrive) sits outside the mission's volume, above it, looks at its centre and has all
+    of it well inside Rerun's field of view (about 55 deg vertically), filling a good part."""
+    contents, records = recorded
+    points = [np.array(box) for box in OBSTACLES]
+    points += [plan(vid) for vid in (1, 2)]
+    points += [np.array([records[vid][0].telemetry.position_ned_m]) for vid in (1, 2)]
+    every = np.concatenate([p.reshape(-1, 3) for p in points])
+    low, high = every.min(axis=0), every.max(axis=0)
+    world = [view for view in contents.views if view.name == "World (NED)"][-1]
+    assert world.eye_position is not None and world.eye_look_target is not None
+    eye, target = np.array(world.eye_position), np.array(world.eye_look_target)
+    assert np.allclose(target, (low + high) / 2.0, atol=1e-5)
+    assert np.any((eye < low) | (eye > high)) and eye[2] < low[2] - 1.0  # outside, above
+    corners = np.array(
+        [[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
+    )
+    axis = (target - eye) / np.linalg.norm(target - eye)
+    to_corners = (corners - eye) / np.linalg.norm(corners - eye, axis=1, keepdims=True)
+    off_axis_deg = np.degrees(np.arccos(np.clip(to_corners @ axis, -1.0, 1.0)))
+    assert off_axis_deg.max() < 25.0, off_axis_deg  # inside half of 55 deg, with room
+    assert off_axis_deg.max() > 12.0, off_axis_deg  # not a speck in the distance
+
+
+def test_panels_only_for_what_the_mission_has(tmp_path: Path) -> None:
+    """A mission without a load on a cable gets no load-angle panel (the ground station's sink,
+    as it opens it for such a mission)."""
+    from dataclasses import replace
+
+    from rich.console import Console
+
+    from groundstation.mission import load_mission
+    from groundstation.station import StationConfig, _open_sink
+
+    mission = load_mission("default")
+    for load, panel in (("fixed", False), ("none", False), ("slung", True)):
+        path = tmp_path / f"{load}.rrd"
+        config = StationConfig(
+            mission=replace(mission, plant=replace(mission.plant, load=load)), record_path=path
+        )
+        sink = _open_sink(config, Console(stderr=True))
+        sink.close()
+        views = {view.name for view in read_recording(path).views}
+        assert "Tracking error [m]" in views and ("Load angles [deg]" in views) == panel, views
 
 
 def test_sample_time_timeline_spans_the_logged_times(
@@ -371,7 +408,7 @@ def test_serve_gives_a_url_and_closes_cleanly(
         try:
             assert sink.url == (
                 f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}"
-                "%2Fproxy"
+                "%2Frelay"
             )
             with urllib.request.urlopen(sink.url, timeout=5) as page:
                 assert page.status == 200 and b"<html" in page.read().lower()
