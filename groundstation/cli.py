@@ -119,6 +119,101 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _benchmark_names(text: str) -> tuple[str, ...]:
+    from groundstation.bench_suite import NAMES
+
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in NAMES]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated benchmarks from {','.join(NAMES)}, got {text!r}"
+        )
+    return names
+
+
+def _add_report_parser(benchmarks: Any) -> None:
+    report = benchmarks.add_parser(
+        "report",
+        help="run the benchmarks this machine can, write one dated results page",
+        description=(
+            "Run the benchmarks one after another, each as its own `loadlift bench NAME "
+            "--json` process: plant, link, link-faults, fuzz and soak always; hil, autopilots "
+            "and fleet when a real PX4 SITL build is found (--px4-dir, else $LOADLIFT_PX4_DIR, "
+            "else ../shared/px4-sitl). Then write one page, DIR/YYYY-MM-DD-report.md (today's; "
+            "a second run on the same day replaces it): the machine, the command, and each "
+            "benchmark's numbers against its targets (pass or miss). Skipped benchmarks and "
+            "progress go to stderr. Without PX4 a report takes about 5 minutes; each PX4 "
+            "benchmark adds 1-5 minutes. Exit code 0 when every benchmark ran (a missed "
+            "target is a result, not an error), 1 when one failed (the page says which), 2 "
+            "when nothing ran."
+        ),
+    )
+    report.add_argument(
+        "--out",
+        type=Path,
+        default=Path("docs") / "results",
+        metavar="DIR",
+        help="folder for the page, made if missing (default: docs/results)",
+    )
+    report.add_argument(
+        "--quick",
+        action="store_true",
+        help="short runs with one vehicle (about a minute without PX4), to check the "
+        "benchmarks work; leaves out link-faults, autopilots and fleet, which fly whole "
+        "missions",
+    )
+    report.add_argument(
+        "--only",
+        type=_benchmark_names,
+        default=(),
+        metavar="NAME,NAME",
+        help="run only these benchmarks (plant, link, link-faults, fuzz, soak, hil, "
+        "autopilots, fleet); naming a PX4 one makes PX4 required",
+    )
+    report.add_argument(
+        "--px4-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="PX4 SITL build with bin/px4 and etc/ for hil, autopilots and fleet; given, it "
+        "must hold one (default: $LOADLIFT_PX4_DIR, else ../shared/px4-sitl, else they are "
+        "skipped)",
+    )
+    report.add_argument(
+        "--no-px4",
+        action="store_true",
+        help="skip the benchmarks that need real PX4, even where a build is found",
+    )
+    report.add_argument(
+        "--json",
+        action="store_true",
+        help="last stdout line: one JSON object (the page, each benchmark's command, result "
+        "and targets met, the skipped ones and why)",
+    )
+    report.set_defaults(handler=_bench_report)
+
+
+def _bench_report(args: argparse.Namespace) -> int:
+    from groundstation.bench_suite import ReportConfig, main
+
+    if args.no_px4 and args.px4_dir is not None:
+        print(
+            "loadlift bench report: error: --no-px4 and --px4-dir contradict each other: give one",
+            file=sys.stderr,
+        )
+        return 2
+    return main(
+        ReportConfig(
+            out_dir=args.out,
+            quick=args.quick,
+            only=args.only,
+            px4_dir=args.px4_dir,
+            no_px4=args.no_px4,
+            json_output=args.json,
+        )
+    )
+
+
 def _run(args: argparse.Namespace) -> int:
     from groundstation.link import GroundZenohSettings
     from groundstation.mission import MissionError, load_mission
@@ -338,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     from groundstation.fault_cli import add_fault_bench_options
 
     add_fault_bench_options(benchmark)
+    _add_report_parser(benchmarks)
 
     viewer_help = (
         "live Rerun view: spawn the native viewer, serve the web viewer (prints its URL), or none"
