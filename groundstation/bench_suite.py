@@ -696,8 +696,29 @@ def _write_page(
             body += f" ({outcome.wall_s:.0f} s)\n\n" + table(
                 ["measure", "value", "target", "result"], [r.cells() for r in outcome.rows]
             )
+            problems = reported_errors(outcome.result or {})
+            if problems:
+                body += "\n\nWhat the benchmark reported going wrong:\n\n" + "\n".join(
+                    f"- {problem}" for problem in problems
+                )
         sections.append((outcome.benchmark.name, body))
     write_report(path, "Benchmark report", "\n".join(intro), sections)
+
+
+def reported_errors(result: dict[str, Any]) -> list[str]:
+    """The errors a benchmark's JSON names (a mission that failed, a run that did not fly), so
+    the page says why a number is missing, not only that it is."""
+    found = []
+    errors = result.get("errors")
+    if isinstance(errors, dict):
+        found += [f"{name}: {text}" for name, text in errors.items() if text]
+    if isinstance(result.get("error"), str) and result["error"]:
+        found.append(result["error"])
+    runs = result.get("runs")
+    for run in runs if isinstance(runs, list) else []:
+        if isinstance(run, dict) and run.get("error"):
+            found.append(f"{run.get('case', 'a run')}: {run['error']}")
+    return [" ".join(text.split()) for text in found]  # one line each in the page
 
 
 def _number(value: float) -> str:

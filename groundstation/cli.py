@@ -142,10 +142,10 @@ def _add_report_parser(benchmarks: Any) -> None:
             "else ../shared/px4-sitl). Then write one page, DIR/YYYY-MM-DD-report.md (today's; "
             "a second run on the same day replaces it): the machine, the command, and each "
             "benchmark's numbers against its targets (pass or miss). Skipped benchmarks and "
-            "progress go to stderr. Without PX4 a report takes about 5 minutes; each PX4 "
-            "benchmark adds 1-5 minutes. Exit code 0 when every benchmark ran (a missed "
-            "target is a result, not an error), 1 when one failed (the page says which), 2 "
-            "when nothing ran."
+            "progress go to stderr. Without PX4 a report takes about 4 minutes; hil adds "
+            "about half a minute, autopilots and fleet about 4 minutes each. Exit code 0 "
+            "when every benchmark ran (a missed target is a result, not an error), 1 when "
+            "one failed (the page says which), 2 when nothing ran."
         ),
     )
     report.add_argument(
@@ -158,7 +158,7 @@ def _add_report_parser(benchmarks: Any) -> None:
     report.add_argument(
         "--quick",
         action="store_true",
-        help="short runs with one vehicle (about a minute without PX4), to check the "
+        help="short runs with one vehicle (under a minute without PX4), to check the "
         "benchmarks work; leaves out link-faults, autopilots and fleet, which fly whole "
         "missions",
     )
