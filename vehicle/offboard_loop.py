@@ -629,6 +629,7 @@ class VehicleNode:
         if kind == CommandKind.LAND:
             if self.mode not in AIRBORNE:
                 return f"land needs the vehicle in the air, it is {self.mode.name}"
+            self._end_consensus_by(kind)
             self.active = None
             self.failsafe = ""
             if self.autopilot.offboard_active:
@@ -639,6 +640,7 @@ class VehicleNode:
         if kind in (CommandKind.HOLD, CommandKind.ABORT):
             if self.mode not in AIRBORNE:
                 return f"{kind.value} needs the vehicle in the air, it is {self.mode.name}"
+            self._end_consensus_by(kind)
             self.active = None
             self.failsafe = ""
             self._hold_here()
@@ -907,6 +909,14 @@ class VehicleNode:
         self.consensus_state = f"following {', '.join(map(str, follower.neighbour_ids))}"
         self._set_mode(VehicleMode.TRACKING, f"consensus {plan.consensus_id}")
         return ""
+
+    def _end_consensus_by(self, kind: CommandKind) -> None:
+        """A command ends the consensus: said so now, since the supervision would only see the
+        mode of before the command's awaits finish."""
+        if self.consensus is not None:
+            self.consensus_state = f"ended: {kind.value} command"
+            self._end_consensus()
+            self._status_dirty = True
 
     def _end_consensus(self) -> None:
         if self.consensus is not None:

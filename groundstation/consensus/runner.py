@@ -55,6 +55,8 @@ from vehicle.interface import (
 )
 
 SYNC_SETTLE_S = 3.0
+# How long past the planned end the fleet may still be tracking before it lands anyway.
+END_GRACE_S = 5.0
 SyncHook = Callable[[int, np.ndarray, np.ndarray], None]
 
 
@@ -299,7 +301,12 @@ def run_consensus_mission(
 
             monitor = SyncMonitor(spec, link, leader_track, on_sync)
         next_sync = time.monotonic()
-        while time.time() < consensus_end + 0.5:
+        # Each vehicle times the trajectory on its autopilot's clock, which may lag the ground
+        # station's: land once every one has ended it, or at the grace's end.
+        while time.time() < consensus_end + 0.5 or (
+            time.time() < consensus_end + END_GRACE_S
+            and any(fleet.mode(i) == VehicleMode.TRACKING for i in ids)
+        ):
             if monitor is not None and time.monotonic() >= next_sync:
                 monitor.update()
                 next_sync = time.monotonic() + 0.5
