@@ -189,6 +189,27 @@ def polynomial_trajectory_json(draw: st.DrawFn) -> dict[str, Any]:
     return body
 
 
+def gentle_move_json(rng: np.random.Generator) -> dict[str, Any]:
+    """A planner-like sampled move 1.5 m up, with its velocity and acceleration: a smoothstep
+    of at most 1 m per axis (0.5 m up or down), short enough for its peak acceleration
+    (6 d / T^2) to stay under 1 m/s^2."""
+    n = int(rng.integers(10, 61))
+    t = np.arange(n) * float(rng.choice([0.1, 0.25]))
+    duration = t[-1]
+    start = rng.uniform(-0.5, 0.5, 3) + np.array([0.0, 0.0, -1.5])
+    move = rng.uniform(-1.0, 1.0, 3) * min(1.0, duration**2 / 8.0)
+    move[2] *= 0.5  # 1-2 m up, +-0.5 m: inside the geofence's 0.3 m floor
+    u = (t / duration)[:, None]
+    return {
+        "kind": "sampled",
+        "id": f"gentle-{int(rng.integers(1_000_000))}",
+        "t_s": t.tolist(),
+        "position_ned_m": (start + move * (3.0 * u**2 - 2.0 * u**3)).tolist(),
+        "velocity_ned_m_s": (move * (6.0 * u - 6.0 * u**2) / duration).tolist(),
+        "acceleration_ned_m_s2": (move * (6.0 - 12.0 * u) / duration**2).tolist(),
+    }
+
+
 TRAJECTORY_JSON = st.one_of(sampled_trajectory_json(), polynomial_trajectory_json())
 
 
@@ -436,7 +457,22 @@ class Fuzzer:
         for prop, strategy, share in shares:
             examples = max(1, round(cases * share))
             self._run_property(prop, strategy, examples, progress)
+        self.gentle_moves(max(1, round(cases * 0.02)))
         return self.counts
+
+    def gentle_moves(self, count: int, seed: int = 0) -> None:
+        """Planner-like moves from a seeded generator, outside hypothesis: the validator must
+        accept every one, so the setpoint path behind an acceptance is fuzzed whatever
+        hypothesis chose (its hostile shapes pass rarely, and how rarely varies with what
+        else the process imported)."""
+        rng = np.random.default_rng(seed)
+        for _ in range(count):
+            before = self.counts.accepted
+            self.trajectory_body(gentle_move_json(rng))
+            for key, add in (("trajectory.gentle", 1), ("trajectory.gentle_accepted", 0)):
+                self.counts.per_target[key] = self.counts.per_target.get(key, 0) + add
+            if self.counts.accepted > before:
+                self.counts.per_target["trajectory.gentle_accepted"] += 1
 
     def _run_property(
         self,

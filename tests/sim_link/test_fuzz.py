@@ -13,8 +13,6 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim_link.fuzz import EndpointFuzzer
 
-pytestmark = pytest.mark.untimed
-
 
 @pytest.fixture
 def fuzzer():

@@ -3,11 +3,7 @@ trajectory validator and the setpoint path, with hostile input from hypothesis."
 
 from __future__ import annotations
 
-import pytest
-
 from vehicle.fuzz import DECODERS, Fuzzer
-
-pytestmark = pytest.mark.untimed
 
 
 def test_decoders_validator_and_setpoint_path_survive_hostile_input() -> None:
@@ -20,6 +16,9 @@ def test_decoders_validator_and_setpoint_path_survive_hostile_input() -> None:
     assert counts.per_target["trajectory"] > 100 and counts.per_target["setpoint"] > 100
     # Meaningful input: some of it is accepted (and its setpoints checked), most rejected.
     assert counts.accepted > 10 and counts.rejected > counts.accepted
-    # and flown through (13 of 300 in the derandomized run: room for hypothesis to vary)
-    assert counts.per_target.get("trajectory.accepted", 0) >= 6
-    assert counts.setpoints_checked > 250
+    # and flown through: every planner-like move passes (the hostile shapes pass rarely, 7-23
+    # of 300 in the derandomized run, varying with what else the process has imported).
+    gentle = counts.per_target["trajectory.gentle"]
+    assert gentle == 30 and counts.per_target["trajectory.gentle_accepted"] == gentle
+    accepted = counts.per_target["trajectory.accepted"]
+    assert counts.setpoints_checked >= 25 * accepted  # 25 samples of each accepted one
