@@ -136,9 +136,13 @@ def test_gps_global_origin_is_streamed_on_both_links_and_answered(
     expected = (_e7(lat), _e7(lon), round(alt * 1000))
     t0 = offboard.now()
     for client in (offboard, gcs):
-        origins = client.wait_count("GPS_GLOBAL_ORIGIN", 3, _from(2), timeout_s=5.0, since=t0)
+        origins = client.wait_count("GPS_GLOBAL_ORIGIN", 5, _from(2), timeout_s=7.0, since=t0)
+        # 1 Hz, as PX4's onboard link: over four or more periods within 10 %, and none missed.
+        # (Arrival times: one message once came 0.22 s late on a loaded machine, the next on
+        # time.)
         periods = [b.t - a.t for a, b in itertools.pairwise(origins)]
-        assert all(0.8 < p < 1.2 for p in periods), periods  # 1 Hz, as PX4's onboard link
+        assert 0.9 < sum(periods) / len(periods) < 1.1, periods
+        assert all(0.5 < p < 1.5 for p in periods), periods
         for origin in (r.msg for r in origins):
             assert (origin.latitude, origin.longitude, origin.altitude) == expected
     # On request (MAV_CMD_REQUEST_MESSAGE 49), at once.
