@@ -13,12 +13,13 @@ runs while the other workers wait between their tests (a lock shared by the work
 other worker holds a fixture's processes through it. Without xdist nothing runs beside them.
 
 Tests marked ``untimed`` (whole modules: planners, physics, parsers; nothing they assert
-depends on how fast they run) take no part in that lock: under xdist they run at the idle CPU
-priority (Linux SCHED_IDLE, every thread of the worker, so the processes they start too), and
-the kernel gives them only the CPU time the other tests leave unused. They are handed out
-right after the alone block, so the workers that would wait through it run them instead; a
-worker returns to normal priority for its next test. Where the priority cannot be restored
-(no root, RLIMIT_NICE under 20) they are ordinary tests.
+depends on how fast they run) run at the idle CPU priority under xdist (Linux SCHED_IDLE,
+every thread of the worker, so the processes they start too): the kernel gives them only the
+CPU time the other tests leave unused. They are handed out right after the alone block, and
+one at a time they run beside it, on the CPU time the alone tests leave idle; those that
+start processes (marked ``integration`` too) wait for the block's end. A worker returns to
+normal priority for its next test. Where the priority cannot be restored (no root,
+RLIMIT_NICE under 20) untimed tests are ordinary tests.
 """
 
 from __future__ import annotations
@@ -59,18 +60,19 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
     # xdist hands out work in this order (--no-loadscope-reorder keeps it). The alone block
     # first, while no other worker holds a fixture's processes (a module's sim_link, its
-    # vehicles) that would share the cores with it; the untimed tests beside it; then the
-    # real-PX4 flights (the longest, 20-50 s each); then the other multi-process flights
-    # (10-40 s), and last the short tests, which fill the workers' ends evenly. Each keeps
-    # its order within.
+    # vehicles) that would share the cores with it; the in-process untimed tests beside it;
+    # then the real-PX4 flights (the longest, 20-50 s each); then the other multi-process
+    # tests (10-40 s), and last the short tests, which fill the workers' ends evenly. Each
+    # keeps its order within.
     def rank(item: pytest.Item) -> int:
+        integration = item.get_closest_marker("integration") is not None
         if item.get_closest_marker("alone") is not None:
             return 0
-        if _untimed(item):
+        if _untimed(item) and not integration:
             return 1
         if item.path.name.startswith("test_px4_"):
             return 2
-        return 3 if item.get_closest_marker("integration") is not None else 4
+        return 3 if integration else 4
 
     items.sort(key=rank)
 
@@ -81,9 +83,10 @@ class _SuiteLock:
     keeps new readers out, so the writer waits only for the tests already running."""
 
     def __init__(self, controller_pid: int) -> None:
-        gate, main = _lock_paths(controller_pid)
+        gate, main, overlap = _lock_paths(controller_pid)
         self._gate: IO[bytes] = open(gate, "ab")  # noqa: SIM115 (held for the run)
         self._main: IO[bytes] = open(main, "ab")  # noqa: SIM115
+        self._overlap: IO[bytes] = open(overlap, "ab")  # noqa: SIM115
         self.exclusive = False
 
     def acquire(self, exclusive: bool) -> None:
@@ -99,6 +102,21 @@ class _SuiteLock:
             fcntl.flock(self._main, fcntl.LOCK_SH)
             fcntl.flock(self._gate, fcntl.LOCK_UN)
 
+    def alone_running(self) -> bool:
+        """Whether an alone test holds the lock now (a probe; it may start right after)."""
+        try:
+            fcntl.flock(self._main, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(self._main, fcntl.LOCK_UN)
+        return False
+
+    def acquire_overlap(self) -> None:
+        fcntl.flock(self._overlap, fcntl.LOCK_EX)
+
+    def release_overlap(self) -> None:
+        fcntl.flock(self._overlap, fcntl.LOCK_UN)
+
     def release(self) -> None:
         fcntl.flock(self._main, fcntl.LOCK_UN)
         if self.exclusive:
@@ -106,9 +124,9 @@ class _SuiteLock:
             self.exclusive = False
 
 
-def _lock_paths(controller_pid: int) -> tuple[Path, Path]:
+def _lock_paths(controller_pid: int) -> tuple[Path, Path, Path]:
     base = Path(tempfile.gettempdir()) / f"loadlift-pytest-{controller_pid}"
-    return base.with_suffix(".gate"), base.with_suffix(".main")
+    return base.with_suffix(".gate"), base.with_suffix(".main"), base.with_suffix(".overlap")
 
 
 # An xdist worker is a child of the run's controller: the controller's pid names the run.
@@ -175,7 +193,26 @@ def pytest_runtest_protocol(
         if not _idle_now:
             _set_policy(os.SCHED_IDLE)
             _idle_now = True
-        yield
+        # Beside an alone test: one untimed test at a time, and none that starts processes.
+        # The idle priority is no full shield on this machine's kernel, which does not
+        # preempt a task inside a system call (exec, a large mmap): with three untimed
+        # workers beside the alone block, the browser and the benchmarks among them, two
+        # alone tests once missed their bounds (0.152 > 0.15 deg of residual swing).
+        if item.get_closest_marker("integration") is not None:
+            _lock.acquire(exclusive=False)
+            try:
+                yield
+            finally:
+                _lock.release()
+            return
+        overlap = _lock.alone_running()
+        if overlap:
+            _lock.acquire_overlap()
+        try:
+            yield
+        finally:
+            if overlap:
+                _lock.release_overlap()
         return
     if _idle_now:
         _set_policy(os.SCHED_OTHER)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.untimed
+pytestmark = [pytest.mark.untimed, pytest.mark.integration]  # each test a CLI process
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 

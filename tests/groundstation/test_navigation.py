@@ -293,6 +293,7 @@ def test_maze_mission_parses() -> None:
     assert len(mission.obstacles) == 6 and len(mission.trajectory.waypoints_ned_m) == 7
 
 
+@pytest.mark.integration  # the CLI as a process
 def test_plan_mission_cli_json_and_plot(tmp_path: Path) -> None:
     import json
     import subprocess
@@ -327,6 +328,7 @@ def test_plan_mission_cli_json_and_plot(tmp_path: Path) -> None:
     assert plot.stat().st_size > 10_000
 
 
+@pytest.mark.integration  # the CLI as a process
 def test_plan_mission_cli_names_a_blocked_segment(tmp_path: Path) -> None:
     import subprocess
     import sys

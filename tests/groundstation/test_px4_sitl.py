@@ -89,8 +89,8 @@ def test_instance_slots_skip_busy_ports() -> None:
         holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             holder.bind(("0.0.0.0", px4_sitl.OFFBOARD_PORT_BASE + base))
-            moved = px4_sitl.free_instance_base(2)
-            assert moved > base
+            moved = px4_sitl.free_instance_base(2)  # the ports alone: another run's locks aside
+            assert base not in (moved, moved + 1)
             ports = [p for i in range(moved, moved + 2) for _, _, p in px4_sitl.instance_ports(i)]
             assert px4_sitl.OFFBOARD_PORT_BASE + base not in ports
         finally:

@@ -36,7 +36,8 @@ from vehicle.interface import Telemetry, VehicleMode
 if TYPE_CHECKING:
     from playwright.sync_api import Page
 
-pytestmark = [pytest.mark.integration]
+# Untimed: the render waits have time-outs only, so the browser may run at idle priority.
+pytestmark = [pytest.mark.integration, pytest.mark.untimed]
 
 CHROMIUM_ENV = "LOADLIFT_CHROMIUM"
 # SwiftShader: Chromium's software GPU, so WebGL runs on a machine without one.

@@ -36,7 +36,9 @@ def tables(page: str) -> dict[str, dict[str, list[str]]]:
     return found
 
 
+# Untimed: it checks the page against the JSON, not the numbers against their targets.
 @pytest.mark.integration
+@pytest.mark.untimed
 def test_a_quick_report_writes_todays_page_with_each_benchmarks_numbers(tmp_path: Path) -> None:
     out = tmp_path / "results"
     result = report("--quick", "--only", "plant,link", "--out", str(out), "--json")

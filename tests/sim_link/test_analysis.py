@@ -216,6 +216,7 @@ def test_stability_cli_prints_the_grid_and_json(capsys: pytest.CaptureFixture[st
     assert len(payload["max_real_part"]) == len(payload["inertia_scales"])
 
 
+@pytest.mark.integration  # the module as a process
 def test_module_entry_point_runs_headless() -> None:
     result = subprocess.run(
         [sys.executable, "-m", "sim_link.analysis", "--help"],
