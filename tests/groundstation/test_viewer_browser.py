@@ -40,6 +40,8 @@ if TYPE_CHECKING:
 pytestmark = [pytest.mark.integration, pytest.mark.untimed]
 
 CHROMIUM_ENV = "LOADLIFT_CHROMIUM"
+# The last run's screenshot of the whole viewer (out/ is not tracked).
+ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
 # SwiftShader: Chromium's software GPU, so WebGL runs on a machine without one.
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
 VIEWPORT = {"width": 1280, "height": 800}
@@ -364,6 +366,9 @@ def test_the_served_flight_renders_in_a_browser(
                 pixels = wait_for("the flight in the 3D view", drawn, RENDER_TIMEOUT_S)
                 done("flight drawn")
                 page.screenshot(path=tmp_path / "viewer.png")
+                # Kept past pytest's temporary folders, for a person (or CI's log) to look at.
+                ARTIFACTS.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(tmp_path / "viewer.png", ARTIFACTS / "viewer.png")
             finally:
                 context.close()
     finally:
@@ -372,7 +377,7 @@ def test_the_served_flight_renders_in_a_browser(
     done("closed")
     stderr = capfd.readouterr().err
     with capfd.disabled():
-        print(f"\n[viewer] {phases} s; screenshots in {tmp_path}")
+        print(f"\n[viewer] {phases} s; screenshot kept as {ARTIFACTS / 'viewer.png'}")
     assert processes_with(str(profile)) == [], "Chromium outlived the test"
     assert processes_with(f"--web-viewer-port {web_port}") == [], "the web viewer outlived it"
 
